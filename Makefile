@@ -1,0 +1,52 @@
+# camrl_jax: `make experiment TASKS=mt10` trains, `make test` tests; both set themselves up.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+# make experiment options (empty = the default of camrl_jax.config.TrainConfig)
+TASKS ?= mt10
+ALGO ?= sac
+EPOCHS ?=
+SEED ?=
+OUT ?=
+ENVS ?=
+
+EXPERIMENT_ARGS = --tasks $(TASKS) --algo $(ALGO) \
+	$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(SEED),--seed $(SEED)) \
+	$(if $(OUT),--out $(OUT)) $(if $(ENVS),--envs $(ENVS))
+
+.PHONY: setup test experiment bench lint format clean
+
+setup: $(STAMP)
+
+# Re-installs only when pyproject.toml changes.
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+# The whole suite with jit disabled (the user's requirement), then the pure-function tests jitted.
+test: setup
+	JAX_DISABLE_JIT=1 $(PY) -m pytest tests
+	$(PY) -m pytest tests -m pure
+
+experiment: setup
+	$(PY) experiments/run.py $(EXPERIMENT_ARGS)
+
+bench: setup
+	$(PY) experiments/bench.py update --tasks 10 --batch 128
+	$(PY) experiments/bench.py update --tasks 50 --batch 128
+	$(PY) experiments/bench.py train --tasks $(TASKS)
+
+lint: setup
+	$(VENV)/bin/ruff check camrl_jax experiments tests
+	$(VENV)/bin/ruff format --check camrl_jax experiments tests
+
+format: setup
+	$(VENV)/bin/ruff format camrl_jax experiments tests
+	$(VENV)/bin/ruff check --fix camrl_jax experiments tests
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache

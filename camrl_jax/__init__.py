@@ -1,0 +1,30 @@
+"""camrl_jax: CAMRL (curriculum-based asymmetric multi-task RL) in functional JAX.
+
+The public API, short and explicit:
+
+- configuration: `SACConfig`, `TrainConfig`, `ConfigError`;
+- multi-task SAC: `make_sac` (pure single-task update, vmapped across stacked `[T, ...]` agents),
+  `make_multitask_step` (G updates of all T tasks in one jitted `lax.scan`), `SACState`;
+- replay: the `replay` module (`init_replay`, `insert`, `sample`, ...);
+- environments: `make_env`, `TASK_SETS`;
+- training: `Trainer` and `train` live in `camrl_jax.train`.
+"""
+
+from camrl_jax import replay
+from camrl_jax.config import ConfigError, SACConfig, TrainConfig
+from camrl_jax.envs import TASK_SETS, make_env
+from camrl_jax.sac import SACState, make_multitask_step, make_sac
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "TASK_SETS",
+    "ConfigError",
+    "SACConfig",
+    "SACState",
+    "TrainConfig",
+    "make_env",
+    "make_multitask_step",
+    "make_sac",
+    "replay",
+]

@@ -1,0 +1,113 @@
+"""Frozen configuration dataclasses and their validation.
+
+Every field a user can set is documented here; `validate` turns a bad value into a
+`ConfigError` that names the field, the value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+ALGOS = ("sac",)
+ENV_STRATEGIES = ("async", "sync")
+# The replay buffer may use at most this much memory by default (all tasks together).
+DEFAULT_REPLAY_BUDGET_BYTES = 2 * 1024**3
+MAX_REPLAY_PER_TASK = 1_000_000
+
+
+class ConfigError(ValueError):
+    """A configuration value a user chose is invalid; the message names it and the choices."""
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Soft actor-critic of one task (SPEC section 1); identical for every task."""
+
+    hidden: tuple[int, ...] = (128, 64, 32, 16)  # paper appendix architecture
+    lr: float = 3e-4  # Adam, for actor, critic and temperature
+    gamma: float = 0.99  # discount
+    tau: float = 0.005  # Polyak rate of the target critics
+    batch_size: int = 128  # transitions per task per update
+    init_log_alpha: float = 0.0  # initial log temperature
+    target_entropy_scale: float = 1.0  # target entropy = -scale * |A|
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    independent_init: bool = False  # default: all tasks start from the same parameters
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: suite, algorithm, budget, evaluation and output."""
+
+    tasks: str = "mt10"  # task set name (see camrl_jax.envs.TASK_SETS)
+    algo: str = "sac"  # one of ALGOS
+    epochs: int = 60  # each epoch = `steps_per_epoch` env steps per task
+    steps_per_epoch: int = 500  # K; one Meta-World episode
+    prefill: int = 5000  # random-action steps per task before the first epoch
+    updates_per_step: int = 1  # gradient updates per env step per task (update-to-data ratio)
+    update_every: int = 50  # env steps between two jitted update calls (G = this * UTD)
+    replay_capacity: int = 0  # transitions per task; 0 = auto (see `replay_capacity_for`)
+    eval_every: int = 5  # evaluate every this many epochs (and after the last)
+    eval_episodes: int = 1  # deterministic evaluation episodes per task
+    seed: int = 0
+    envs: str = "async"  # one of ENV_STRATEGIES: subprocess or in-process vector env
+    out: str = ""  # run directory; "" = runs/<tasks>-<algo>-seed<seed>-<timestamp>
+    progress: bool = True  # show a progress bar
+    sac: SACConfig = field(default_factory=SACConfig)
+
+    def replace(self, **changes) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _positive(name: str, value, allow_zero: bool = False) -> None:
+    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    ok = ok and (value >= 0 if allow_zero else value > 0)
+    if not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise ConfigError(f"invalid {name}={value!r}; it must be a finite number {bound}")
+
+
+def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
+    """Check every field; return `cfg` unchanged or raise `ConfigError` naming the bad value."""
+    if task_set_names and cfg.tasks.lower() not in task_set_names:
+        raise ConfigError(
+            f"unknown task set {cfg.tasks!r}; valid choices: {', '.join(task_set_names)}"
+        )
+    if cfg.algo not in ALGOS:
+        raise ConfigError(f"unknown algorithm {cfg.algo!r}; valid choices: {', '.join(ALGOS)}")
+    if cfg.envs not in ENV_STRATEGIES:
+        raise ConfigError(
+            f"unknown env strategy {cfg.envs!r}; valid choices: {', '.join(ENV_STRATEGIES)}"
+        )
+    for name in ("epochs", "steps_per_epoch", "updates_per_step", "update_every"):
+        _positive(name, getattr(cfg, name))
+        if not isinstance(getattr(cfg, name), int):
+            raise ConfigError(f"invalid {name}={getattr(cfg, name)!r}; it must be an integer")
+    for name in ("prefill", "replay_capacity", "eval_every", "eval_episodes", "seed"):
+        _positive(name, getattr(cfg, name), allow_zero=True)
+    s = cfg.sac
+    for name in ("lr", "tau", "batch_size", "target_entropy_scale"):
+        _positive(f"sac.{name}", getattr(s, name))
+    if not 0.0 <= s.gamma < 1.0:
+        raise ConfigError(f"invalid sac.gamma={s.gamma!r}; it must lie in [0, 1)")
+    if not 0.0 < s.tau <= 1.0:
+        raise ConfigError(f"invalid sac.tau={s.tau!r}; it must lie in (0, 1]")
+    if not s.hidden or any(not isinstance(h, int) or h <= 0 for h in s.hidden):
+        raise ConfigError(f"invalid sac.hidden={s.hidden!r}; it must be positive integers")
+    if cfg.prefill < s.batch_size:
+        raise ConfigError(
+            f"invalid prefill={cfg.prefill}; it must be at least the batch size {s.batch_size}"
+        )
+    return cfg
+
+
+def replay_capacity_for(cfg: TrainConfig, num_tasks: int, bytes_per_transition: int) -> int:
+    """Per-task replay capacity: the configured one, or the smallest of the run's total steps,
+    1e6 (SPEC default) and what fits `DEFAULT_REPLAY_BUDGET_BYTES` over all tasks."""
+    if cfg.replay_capacity:
+        return cfg.replay_capacity
+    run_steps = cfg.prefill + cfg.epochs * cfg.steps_per_epoch
+    fits = DEFAULT_REPLAY_BUDGET_BYTES // (num_tasks * bytes_per_transition)
+    return int(max(cfg.sac.batch_size, min(run_steps, MAX_REPLAY_PER_TASK, fits)))

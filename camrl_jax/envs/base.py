@@ -1,0 +1,96 @@
+"""Suite-independent multi-task environment interface (`TaskEnv`, `StepResult`).
+
+A `TaskEnv` holds one environment per task (T of them) and steps them together (`step`) or one at
+a time (`step_task`). Finished episodes are auto-reset within the same call, so ``obs`` is always
+the observation to act on next, while ``next_obs`` is the true successor that belongs in replay.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
+
+VECTOR_STRATEGIES: tuple[str, ...] = ("async", "sync")
+
+
+class StepResult(NamedTuple):
+    """One transition for every task ([T, ...]), or for one task (no T axis) from `step_task`.
+
+    ``obs`` [T, obs_dim] float32 is what to act on next (the reset observation where an episode
+    ended); ``next_obs`` [T, obs_dim] float32 is the true successor (the final observation where an
+    episode ended), the one to store in replay; ``reward`` [T] float32; ``terminated`` [T] bool
+    (true terminal, no bootstrap); ``truncated`` [T] bool (time limit, bootstrap through it);
+    ``success`` [T] float32 (the suite's success flag of this step, of the final step where an
+    episode ended).
+    """
+
+    obs: np.ndarray
+    next_obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    success: np.ndarray
+
+
+def check_vector_strategy(vector_strategy: str) -> str:
+    """Return `vector_strategy` if it is one of `VECTOR_STRATEGIES`, else raise ValueError."""
+    if vector_strategy not in VECTOR_STRATEGIES:
+        raise ValueError(
+            f"unknown vector_strategy {vector_strategy!r}; "
+            f"valid choices: {', '.join(VECTOR_STRATEGIES)}"
+        )
+    return vector_strategy
+
+
+class TaskEnv(abc.ABC):
+    """T task environments behind one batched interface; every suite implements this.
+
+    Attributes: ``task_names`` (T names, in env order), ``num_tasks`` (T), ``obs_dim``, ``act_dim``,
+    ``action_low``/``action_high`` ([act_dim] float32), ``max_episode_steps`` (time limit),
+    ``discrete`` (whether actions are integer indices). Use as a context manager to close it.
+    """
+
+    task_names: tuple[str, ...]
+    num_tasks: int
+    obs_dim: int
+    act_dim: int
+    action_low: np.ndarray
+    action_high: np.ndarray
+    max_episode_steps: int
+    discrete: bool
+
+    @abc.abstractmethod
+    def reset(self) -> np.ndarray:
+        """Reset every task; return the first observations, [T, obs_dim] float32."""
+
+    @abc.abstractmethod
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Step every task with ``actions`` [T, act_dim]; auto-reset finished episodes."""
+
+    @abc.abstractmethod
+    def reset_task(self, t: int) -> np.ndarray:
+        """Reset only task ``t``; return its first observation, [obs_dim] float32."""
+
+    @abc.abstractmethod
+    def step_task(self, t: int, action: np.ndarray) -> StepResult:
+        """Step only task ``t`` with ``action`` [act_dim]; fields have no T axis (0-d scalars)."""
+
+    def random_actions(self, rng: np.random.Generator) -> np.ndarray:
+        """Uniform random actions in the action box, [T, act_dim] float32."""
+        u = rng.uniform(size=(self.num_tasks, self.act_dim))
+        return (self.action_low + u * (self.action_high - self.action_low)).astype(np.float32)
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Release the environments (and worker processes); safe to call twice."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()

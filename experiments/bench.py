@@ -1,0 +1,182 @@
+"""Throughput benchmarks; each prints one JSON line. Ratios are what matter on noisy machines.
+
+    python experiments/bench.py update --tasks 10 --batch 128 [--torch-peer ~/torch-peer/bin/python]
+    python experiments/bench.py train --tasks mt10 --seconds 30
+
+`update`: task-updates/s of the jitted T-task SAC update (one update of T tasks = T
+task-updates). With `--torch-peer PYTHON` it also runs `../shared/bench/torch_peer_sac.py`
+with that interpreter right after, in the same run, and reports the ratio.
+
+`train`: end-to-end env-steps/s of the training loop, with `env_only_steps_per_s` (random
+actions, no learning) and `update_only_steps_per_s` (updates alone, converted to env steps at
+the update-to-data ratio), all measured in the same run. Env steps count every task's step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from camrl_jax.sharding import use_all_cpu_cores
+
+PEER = Path(__file__).resolve().parents[1] / ".." / "shared" / "bench" / "torch_peer_sac.py"
+
+
+def _timed(fn, seconds: float) -> tuple[int, float]:
+    """Call `fn()` (which blocks until done) repeatedly for about `seconds`; (calls, elapsed)."""
+    fn()  # warm-up / compile
+    calls, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        fn()
+        calls += 1
+    return calls, time.perf_counter() - start
+
+
+def _peak_memory_mb() -> dict:
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    return {"peak_rss_mb": round(own, 1), "peak_rss_largest_child_mb": round(children, 1)}
+
+
+def bench_update(args) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from camrl_jax import replay as rb
+    from camrl_jax.config import SACConfig
+    from camrl_jax.sac import make_multitask_step, make_sac
+    from camrl_jax.sharding import shard_tasks, task_mesh
+
+    t, obs_dim, act_dim, capacity = args.tasks, args.obs_dim, args.act_dim, 10_000
+    sac = make_sac(SACConfig(batch_size=args.batch), obs_dim, act_dim)
+    mesh = task_mesh(t, args.devices)
+    state = shard_tasks(sac.init_stacked(jax.random.key(0), t), mesh)
+    keys = jax.random.split(jax.random.key(1), 3)
+    data = rb.Transition(
+        obs=jax.random.normal(keys[0], (t, capacity, obs_dim)),
+        action=jax.random.uniform(keys[1], (t, capacity, act_dim), minval=-1, maxval=1),
+        reward=jax.random.normal(keys[2], (t, capacity)),
+        next_obs=jax.random.normal(keys[0], (t, capacity, obs_dim)) * 0.5,
+        terminal=jnp.zeros((t, capacity)),
+    )
+    replay = rb.ReplayState(data, jnp.zeros(t, jnp.int32), jnp.full(t, capacity, jnp.int32))
+    replay = shard_tasks(replay, mesh)
+    step = make_multitask_step(sac, args.batch, args.updates)
+    box = {"state": state, "i": 0}
+
+    def run():
+        box["state"], _ = step(box["state"], replay, jax.random.key(box["i"]))
+        box["i"] += 1
+        jax.block_until_ready(box["state"])
+
+    calls, elapsed = _timed(run, args.seconds)
+    out = {
+        "bench": "update",
+        "tasks": t,
+        "batch": args.batch,
+        "updates_per_call": args.updates,
+        "devices": mesh.devices.size,
+        "seconds": round(elapsed, 2),
+        "task_updates_per_s": round(calls * args.updates * t / elapsed, 1),
+    }
+    if args.torch_peer:
+        cmd = [
+            args.torch_peer,
+            str(PEER.resolve()),
+            "--tasks",
+            str(t),
+            "--batch",
+            str(args.batch),
+            "--seconds",
+            str(args.seconds),
+        ]
+        peer = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+        out["torch_peer_task_updates_per_s"] = peer["task_updates_per_s"]
+        out["speedup_vs_torch_peer"] = round(
+            out["task_updates_per_s"] / peer["task_updates_per_s"], 2
+        )
+    return out
+
+
+def bench_train(args) -> dict:
+    import jax
+    import numpy as np
+
+    from camrl_jax.config import TrainConfig
+    from camrl_jax.train import Trainer
+
+    cfg = TrainConfig(
+        tasks=args.tasks, envs=args.envs, prefill=args.prefill, progress=False, epochs=1000
+    )
+    trainer = Trainer(cfg)
+    try:
+        num_tasks, utd = trainer.env.num_tasks, cfg.updates_per_step
+        trainer.prefill()
+        rng = np.random.default_rng(0)
+        env_calls, env_s = _timed(
+            lambda: trainer.env.step(trainer.env.random_actions(rng)), args.seconds
+        )
+
+        def update():
+            trainer.state, m = trainer._update(trainer.state, trainer.replay, jax.random.key(0))
+            jax.block_until_ready(m)
+
+        upd_calls, upd_s = _timed(update, args.seconds)
+        trainer.obs = trainer.env.reset()
+        chunk_calls, chunk_s = _timed(trainer.train_chunk, args.seconds)
+    finally:
+        trainer.close()
+    env_only = env_calls * num_tasks / env_s
+    update_only = upd_calls * cfg.update_every * utd * num_tasks / upd_s / utd
+    end_to_end = chunk_calls * cfg.update_every * num_tasks / chunk_s
+    sequential = 1.0 / (1.0 / env_only + 1.0 / update_only)
+    return {
+        "bench": "train",
+        "tasks": args.tasks,
+        "envs": args.envs,
+        "num_tasks": num_tasks,
+        "devices": trainer.mesh.devices.size,
+        "update_every": cfg.update_every,
+        "env_steps_per_s": round(end_to_end, 1),
+        "env_only_steps_per_s": round(env_only, 1),
+        "update_only_steps_per_s": round(update_only, 1),
+        "sequential_ceiling_steps_per_s": round(sequential, 1),
+        "fraction_of_sequential": round(end_to_end / sequential, 3),
+        "fraction_of_overlapped": round(end_to_end / min(env_only, update_only), 3),
+        "replay_bytes": trainer.replay_bytes,
+        **_peak_memory_mb(),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="bench", required=True)
+    u = sub.add_parser("update", help="task-updates/s of the vmapped SAC update")
+    u.add_argument("--tasks", type=int, default=10)
+    u.add_argument("--batch", type=int, default=128)
+    u.add_argument("--obs-dim", type=int, default=39)
+    u.add_argument("--act-dim", type=int, default=4)
+    u.add_argument("--updates", type=int, default=50, help="updates per jitted call (G)")
+    u.add_argument("--seconds", type=float, default=20.0)
+    u.add_argument("--devices", type=int, default=None, help="task-axis devices (default all)")
+    u.add_argument("--torch-peer", help="python of a venv with torch: also run the torch peer")
+    t = sub.add_parser("train", help="end-to-end env-steps/s against env-only and update-only")
+    t.add_argument("--tasks", default="mt10")
+    t.add_argument("--envs", default="async")
+    t.add_argument("--seconds", type=float, default=30.0)
+    t.add_argument("--prefill", type=int, default=1000)
+    t.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
+    args = p.parse_args(argv)
+    use_all_cpu_cores(args.devices)
+    result = bench_update(args) if args.bench == "update" else bench_train(args)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

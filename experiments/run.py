@@ -1,0 +1,79 @@
+"""`make experiment`: train one run and write its directory (see README for the options).
+
+Bad input (unknown task set or algorithm, invalid number) prints one line naming the bad value
+and the valid choices, and exits with code 2; a NaN/inf in training exits with code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from camrl_jax.sharding import use_all_cpu_cores
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    def error(self, message: str):
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = _OneLineParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", default="mt10", help="task set: mt10, mt50, mt3, mt1")
+    p.add_argument("--algo", default="sac", help="algorithm: sac")
+    p.add_argument("--epochs", type=int, help="epochs of steps_per_epoch env steps per task")
+    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--out", help="run directory (default runs/<tasks>-<algo>-seed<seed>-<time>)")
+    p.add_argument("--envs", help="async (subprocess workers, default) or sync (in-process)")
+    p.add_argument("--steps-per-epoch", type=int, help="K env steps per task per epoch")
+    p.add_argument("--prefill", type=int, help="random-action steps per task before epoch 0")
+    p.add_argument("--eval-every", type=int, help="evaluate every this many epochs")
+    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
+    p.add_argument("--replay-capacity", type=int, help="transitions per task (0 = auto)")
+    p.add_argument("--batch-size", type=int, help="transitions per task per update")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    return p.parse_args(argv)
+
+
+def config_from_args(args: argparse.Namespace):
+    from camrl_jax.config import SACConfig, TrainConfig
+
+    fields = (
+        "tasks",
+        "algo",
+        "epochs",
+        "seed",
+        "out",
+        "envs",
+        "steps_per_epoch",
+        "prefill",
+        "eval_every",
+        "eval_episodes",
+        "replay_capacity",
+    )
+    changes = {f: getattr(args, f) for f in fields if getattr(args, f) not in (None, "")}
+    sac = SACConfig() if args.batch_size is None else SACConfig(batch_size=args.batch_size)
+    return TrainConfig(**changes, progress=not args.no_progress, sac=sac)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    use_all_cpu_cores()
+    from camrl_jax.config import ConfigError
+    from camrl_jax.train import NonFiniteError, train
+
+    try:
+        run_dir = train(config_from_args(args))
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except NonFiniteError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"run written to {run_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

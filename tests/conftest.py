@@ -1,0 +1,81 @@
+"""Shared test helpers: tiny configs (T=3, batch 8, hidden 16) and a fake multi-task env."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from camrl_jax.config import SACConfig, TrainConfig
+from camrl_jax.envs.base import StepResult, TaskEnv
+
+TINY_SAC = SACConfig(hidden=(16, 16), batch_size=8)
+
+
+def tiny_train_config(**changes) -> TrainConfig:
+    base = dict(
+        tasks="mt3",
+        epochs=2,
+        steps_per_epoch=8,
+        prefill=16,
+        update_every=4,
+        eval_every=1,
+        eval_episodes=1,
+        envs="sync",
+        progress=False,
+        sac=TINY_SAC,
+    )
+    return TrainConfig(**{**base, **changes})
+
+
+class FakeTaskEnv(TaskEnv):
+    """T deterministic linear systems with a time limit; `nan_after` injects a NaN reward."""
+
+    def __init__(self, num_tasks=3, obs_dim=5, act_dim=2, horizon=6, seed=0, nan_after=None):
+        self.task_names = tuple(f"fake-{i}" for i in range(num_tasks))
+        self.num_tasks, self.obs_dim, self.act_dim = num_tasks, obs_dim, act_dim
+        self.action_low = -np.ones(act_dim, np.float32)
+        self.action_high = np.ones(act_dim, np.float32)
+        self.max_episode_steps, self.discrete = horizon, False
+        rng = np.random.default_rng(seed)
+        self._mix = rng.normal(size=(num_tasks, act_dim, obs_dim)).astype(np.float32) * 0.1
+        self._start = rng.normal(size=(num_tasks, obs_dim)).astype(np.float32)
+        self._nan_after, self._calls = nan_after, 0
+        self.reset()
+
+    def reset(self):
+        self._obs, self._t = self._start.copy(), np.zeros(self.num_tasks, int)
+        return self._obs.copy()
+
+    def step(self, actions):
+        return self._advance(np.arange(self.num_tasks), np.asarray(actions))
+
+    def _advance(self, tasks, actions):
+        self._calls += 1
+        mix, obs = self._mix[tasks], self._obs[tasks]
+        next_obs = (0.9 * obs + np.einsum("ta,tao->to", actions, mix)).astype(np.float32)
+        reward = -np.square(next_obs).sum(-1).astype(np.float32)
+        if self._nan_after is not None and self._calls > self._nan_after:
+            reward[tasks == 1] = np.nan
+        self._t[tasks] += 1
+        truncated = self._t[tasks] >= self.max_episode_steps
+        obs = np.where(truncated[:, None], self._start[tasks], next_obs).astype(np.float32)
+        self._obs[tasks], self._t[tasks] = obs, np.where(truncated, 0, self._t[tasks])
+        success = (reward > -1.0).astype(np.float32)
+        terminated = np.zeros(len(tasks), bool)
+        return StepResult(obs.copy(), next_obs, reward, terminated, truncated, success)
+
+    def reset_task(self, t):
+        self._obs[t], self._t[t] = self._start[t], 0
+        return self._obs[t].copy()
+
+    def step_task(self, t, action):
+        result = self._advance(np.array([t]), np.asarray(action)[None])
+        return StepResult(*(x[0] for x in result))
+
+    def close(self):
+        pass
+
+
+@pytest.fixture
+def fake_env():
+    return FakeTaskEnv()

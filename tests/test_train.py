@@ -1,0 +1,116 @@
+"""Trainer: run directory contents, truncation handling, determinism, NaN detection."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+from conftest import FakeTaskEnv, tiny_train_config
+
+from camrl_jax.config import MAX_REPLAY_PER_TASK, replay_capacity_for
+from camrl_jax.train import NonFiniteError, Trainer, train
+
+
+def read_metrics(run_dir):
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_run_writes_the_run_directory(tmp_path):
+    run_dir = train(tiny_train_config(out=str(tmp_path / "run")), env=FakeTaskEnv())
+    assert {"config.json", "metrics.jsonl", "results.md", "results.csv", "tb"} <= {
+        p.name for p in run_dir.iterdir()
+    }
+    records = read_metrics(run_dir)
+    assert [r["epoch"] for r in records] == [0, 1]
+    for r in records:
+        assert r["mode"] == "parallel"
+        for key in ("critic_loss", "actor_loss", "alpha", "train_return", "eval_return"):
+            assert len(r[key]) == 3
+        assert np.isfinite(r["critic_loss"]).all()
+    assert records[-1]["env_steps"] == 16 + 2 * 8
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["task_names"] == ["fake-0", "fake-1", "fake-2"]
+    table = (run_dir / "results.md").read_text()
+    assert "fake-2" in table and "success rate" in table
+    assert len((run_dir / "results.csv").read_text().splitlines()) == 1 + 3 + 1
+    assert list((run_dir / "tb").iterdir())
+
+
+def test_existing_run_directory_is_refused_and_kept(tmp_path):
+    cfg = tiny_train_config(out=str(tmp_path / "run"), epochs=1)
+    run_dir = train(cfg, env=FakeTaskEnv())
+    before = (run_dir / "metrics.jsonl").read_text()
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(cfg, env=FakeTaskEnv())
+    assert (run_dir / "metrics.jsonl").read_text() == before
+
+
+def test_truncated_steps_are_stored_as_non_terminal_with_the_final_obs():
+    env = FakeTaskEnv(horizon=3)
+    trainer = Trainer(tiny_train_config(), env=env)
+    batch = trainer.collect(4, random=True)
+    assert batch.obs.shape == (3, 4, 5) and batch.terminal.shape == (3, 4)
+    np.testing.assert_array_equal(batch.terminal, 0.0)
+    # step 3 truncated: its next_obs is the final state, the following obs is the reset state
+    assert not np.allclose(batch.next_obs[:, 2], batch.obs[:, 3])
+    np.testing.assert_allclose(batch.obs[:, 3], env._start)
+    np.testing.assert_allclose(batch.next_obs[:, 1], batch.obs[:, 2])
+    assert all(len(r) == 1 for r in trainer.stats.returns)
+
+
+def test_same_seed_gives_identical_parameters():
+    def params(seed):
+        trainer = Trainer(tiny_train_config(seed=seed), env=FakeTaskEnv())
+        trainer.prefill()
+        trainer.train_epoch()
+        return jax.device_get(trainer.state.actor_params)
+
+    a, b, c = params(0), params(0), params(1)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    assert not all(np.allclose(x, z) for x, z in zip(jax.tree.leaves(a), jax.tree.leaves(c)))
+
+
+def test_nan_reward_stops_the_run_naming_task_and_keeps_metrics(tmp_path):
+    cfg = tiny_train_config(out=str(tmp_path / "run"), epochs=3)
+    with pytest.raises(NonFiniteError, match=r"non-finite reward in task 'fake-1'"):
+        train(cfg, env=FakeTaskEnv(nan_after=16 + 8))
+    records = read_metrics(tmp_path / "run")
+    assert [r["epoch"] for r in records] == [0]
+
+
+def test_diverging_loss_stops_the_run_naming_task_and_quantity(tmp_path):
+    from camrl_jax.config import SACConfig
+
+    cfg = tiny_train_config(
+        out=str(tmp_path / "run"), epochs=2, sac=SACConfig(hidden=(16, 16), batch_size=8, lr=1e30)
+    )
+    with pytest.raises(NonFiniteError, match=r"non-finite (critic_loss|q_mean) in task 'fake-"):
+        train(cfg, env=FakeTaskEnv())
+
+
+def test_default_replay_capacity_stays_under_the_memory_budget():
+    from camrl_jax.config import TrainConfig
+    from camrl_jax.replay import bytes_per_transition
+
+    per = bytes_per_transition(39, 4)
+    long_run = TrainConfig(epochs=4000)
+    for num_tasks in (10, 50):
+        capacity = replay_capacity_for(long_run, num_tasks, per)
+        assert capacity <= MAX_REPLAY_PER_TASK
+        assert capacity * num_tasks * per < 4 * 1024**3
+    short = TrainConfig(epochs=2, prefill=100)
+    assert replay_capacity_for(short, 10, per) == 100 + 2 * 500
+    assert replay_capacity_for(TrainConfig(replay_capacity=777), 10, per) == 777
+
+
+@pytest.mark.slow
+def test_smoke_on_metaworld_subset(tmp_path):
+    cfg = tiny_train_config(tasks="mt1", out=str(tmp_path / "mw"), epochs=1)
+    run_dir = train(cfg)
+    record = read_metrics(run_dir)[0]
+    assert len(record["eval_return"]) == 1 and record["eval_success"][0] in (0.0, 1.0)
+    assert np.isfinite(record["eval_return"][0])
+    assert "reach-v3" in (run_dir / "results.md").read_text()
