@@ -10,7 +10,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-ALGOS = ("sac",)
+ALGOS = ("camrl", "sac")
 ENV_STRATEGIES = ("async", "sync")
 # The replay buffer may use at most this much memory by default (all tasks together).
 DEFAULT_REPLAY_BUDGET_BYTES = 2 * 1024**3
@@ -38,24 +38,72 @@ class SACConfig:
 
 
 @dataclass(frozen=True)
+class CAMRLConfig:
+    """CAMRL's own hyper-parameters (SPEC sections 2-7); the defaults are the paper's."""
+
+    warmup_epochs: int = 10  # N: parallel-mode epochs before the mode is drawn
+    a: float = 1000.0  # I_mul term (i) = exp(-n / a); inf switches it off
+    b: float = 1 / 40  # I_mul term (ii) = exp(-b L_nor); inf switches it off
+    c: float = 2.0  # I_mul term (iii) interval half-width in stds; 0 switches it off
+    d: float = 200.0  # steepness of the soft rank; 0 makes every rank constant
+    mu1: float = 0.01  # sparsity weight of ||b_t||_1 in term0 and Omega_t
+    mu2: float = 0.01  # weight of -b . l_t in term0
+    radius: float = 0.05  # l1-ball radius of each row b_t
+    kappa: float = 0.01  # weight of Omega_t in the curriculum actor loss (SPEC section 6)
+    fw_iters: int = 10  # Frank-Wolfe iterations per position
+    weights: str = "kendall"  # lambda_k: 'kendall' (uncertainty) or 'fixed' (the fallback)
+    zero_lambdas: tuple[int, ...] = ()  # ablations: these lambda_k are forced to 0
+    always_curriculum: bool = False  # no mode switch: every post-warm-up epoch is curriculum
+    similarity: str = "critic_cosine"  # one of camrl_jax.camrl.transfer.SIMILARITIES
+    prior: str = ""  # "" or a prior ranking name (see camrl_jax.camrl.prior), adds term5
+    mutual_pairs: int = 3  # random task pairs mutually evaluated at the end of each epoch
+    mutual_episodes: int = 1  # episodes per direction of a pair
+    mutual_horizon: int = 200  # step cap of a mutual-evaluation episode
+    embedding_states: int = 100  # replay states for the embedding similarity
+
+
+# Ablations of SPEC section 10 (and the paper's ablation table), as changes to CAMRLConfig.
+PRESETS: dict[str, dict] = {
+    "default": {},
+    "no_mode_switch": {"always_curriculum": True},
+    "amrl": {"always_curriculum": True, "zero_lambdas": (2, 3, 4)},
+    "a_inf": {"a": math.inf},
+    "b_inf": {"b": math.inf},
+    "c0": {"c": 0.0},
+    "d0": {"d": 0.0},
+    "lambda2_0": {"zero_lambdas": (2,)},
+    "lambda3_0": {"zero_lambdas": (3,)},
+    "lambda4_0": {"zero_lambdas": (4,)},
+}
+
+
+def preset(name: str, **changes) -> CAMRLConfig:
+    """The CAMRLConfig of ablation preset `name`, with further `changes` on top."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; valid choices: {', '.join(PRESETS)}")
+    return CAMRLConfig(**{**PRESETS[name], **changes})
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     """One training run: suite, algorithm, budget, evaluation and output."""
 
     tasks: str = "mt10"  # task set name (see camrl_jax.envs.TASK_SETS)
-    algo: str = "sac"  # one of ALGOS
-    epochs: int = 60  # each epoch = `steps_per_epoch` env steps per task
+    algo: str = "camrl"  # one of ALGOS
+    epochs: int = 500  # each epoch = `steps_per_epoch` env steps per task
     steps_per_epoch: int = 500  # K; one Meta-World episode
     prefill: int = 5000  # random-action steps per task before the first epoch
     updates_per_step: int = 1  # gradient updates per env step per task (update-to-data ratio)
     update_every: int = 50  # env steps between two jitted update calls (G = this * UTD)
     replay_capacity: int = 0  # transitions per task; 0 = auto (see `replay_capacity_for`)
-    eval_every: int = 5  # evaluate every this many epochs (and after the last)
+    eval_every: int = 10  # evaluate every this many epochs (and after the last)
     eval_episodes: int = 1  # deterministic evaluation episodes per task
     seed: int = 0
     envs: str = "async"  # one of ENV_STRATEGIES: subprocess or in-process vector env
     out: str = ""  # run directory; "" = runs/<tasks>-<algo>-seed<seed>-<timestamp>
     progress: bool = True  # show a progress bar
     sac: SACConfig = field(default_factory=SACConfig)
+    camrl: CAMRLConfig = field(default_factory=CAMRLConfig)
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
@@ -96,11 +144,52 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
         raise ConfigError(f"invalid sac.tau={s.tau!r}; it must lie in (0, 1]")
     if not s.hidden or any(not isinstance(h, int) or h <= 0 for h in s.hidden):
         raise ConfigError(f"invalid sac.hidden={s.hidden!r}; it must be positive integers")
+    _validate_camrl(cfg.camrl)
     if cfg.prefill < s.batch_size:
         raise ConfigError(
             f"invalid prefill={cfg.prefill}; it must be at least the batch size {s.batch_size}"
         )
     return cfg
+
+
+SIMILARITIES = ("critic_cosine", "actor_cosine", "embedding")
+WEIGHTINGS = ("kendall", "fixed")
+PRIORS = ("", "mt10")
+
+
+def _choice(name: str, value, choices) -> None:
+    if value not in choices:
+        shown = ", ".join(repr(c) if c == "" else c for c in choices)
+        raise ConfigError(f"unknown {name} {value!r}; valid choices: {shown}")
+
+
+def _validate_camrl(c: CAMRLConfig) -> None:
+    for name in (
+        "warmup_epochs",
+        "fw_iters",
+        "mutual_pairs",
+        "mutual_episodes",
+        "mutual_horizon",
+        "embedding_states",
+    ):
+        value = getattr(c, name)
+        if not isinstance(value, int) or value < (
+            0 if name in ("warmup_epochs", "mutual_pairs") else 1
+        ):
+            raise ConfigError(f"invalid camrl.{name}={value!r}; it must be a positive integer")
+    for name in ("a", "b"):  # inf is allowed: it switches the I_mul term off
+        if not getattr(c, name) > 0:
+            raise ConfigError(f"invalid camrl.{name}={getattr(c, name)!r}; it must be > 0 (or inf)")
+    for name in ("c", "d", "mu1", "mu2", "kappa"):
+        _positive(f"camrl.{name}", getattr(c, name), allow_zero=True)
+    if not 0.0 < c.radius < 0.5:
+        raise ConfigError(f"invalid camrl.radius={c.radius!r}; it must lie in (0, 0.5)")
+    _choice("camrl.weights", c.weights, WEIGHTINGS)
+    _choice("camrl.similarity", c.similarity, SIMILARITIES)
+    _choice("prior", c.prior, PRIORS)
+    bad = [k for k in c.zero_lambdas if k not in range(6)]
+    if bad:
+        raise ConfigError(f"invalid camrl.zero_lambdas={c.zero_lambdas!r}; entries must be 0..5")
 
 
 def replay_capacity_for(cfg: TrainConfig, num_tasks: int, bytes_per_transition: int) -> int:

@@ -7,6 +7,7 @@ describe a single task; the task axis is added by stacking parameters and `jax.v
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -14,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-LOG_SQRT_2PI = 0.5 * jnp.log(2.0 * jnp.pi)
+LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class MLP(nn.Module):

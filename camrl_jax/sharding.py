@@ -17,16 +17,17 @@ _SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
 
 
 def use_all_cpu_cores(num_devices: int | None = None) -> None:
-    """Set `XLA_FLAGS` for `num_devices` (default: one per usable core) single-threaded host
-    devices. Must run before JAX initialises its backend; keeps flags the user already set."""
+    """Ask for `num_devices` (default: one per usable core) single-threaded host devices.
+
+    Must run before JAX initialises its backend. Leaves alone a device count or thread setting
+    the user chose (`XLA_FLAGS`, `JAX_NUM_CPU_DEVICES`).
+    """
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" in flags:
+    if "xla_force_host_platform_device_count" in flags or "JAX_NUM_CPU_DEVICES" in os.environ:
         return
-    n = num_devices or len(os.sched_getaffinity(0))
-    extra = f"--xla_force_host_platform_device_count={n}"
+    jax.config.update("jax_num_cpu_devices", num_devices or len(os.sched_getaffinity(0)))
     if "intra_op_parallelism_threads" not in flags:
-        extra += " " + _SINGLE_THREAD
-    os.environ["XLA_FLAGS"] = f"{flags} {extra}".strip()
+        os.environ["XLA_FLAGS"] = f"{flags} {_SINGLE_THREAD}".strip()
 
 
 def task_mesh(num_tasks: int, max_devices: int | None = None) -> Mesh:
@@ -42,6 +43,7 @@ def shard_tasks(tree, mesh: Mesh):
     return jax.device_put(tree, sharding)
 
 
-def replicated(tree, mesh: Mesh):
-    """Place every leaf of `tree` whole on every device of `mesh`."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+def create_sharded(fn, mesh: Mesh):
+    """Build the `[T, ...]` tree `fn()` directly split over `mesh`, so each device allocates only
+    its own shard (no whole copy first: the replay buffer is the run's largest allocation)."""
+    return jax.jit(fn, out_shardings=NamedSharding(mesh, PartitionSpec(AXIS)))()

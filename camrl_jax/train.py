@@ -23,7 +23,7 @@ from camrl_jax.evaluate import evaluate
 from camrl_jax.logging import RunLogger
 from camrl_jax.results import write_results
 from camrl_jax.sac import make_multitask_step, make_sac
-from camrl_jax.sharding import shard_tasks, task_mesh
+from camrl_jax.sharding import create_sharded, shard_tasks, task_mesh
 
 METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_loss", "alpha")
 
@@ -63,6 +63,18 @@ class EpisodeStats:
         self.running[:] = 0.0
         self.succeeded[:] = False
 
+    def add_task(self, t: int, reward, success, done) -> None:
+        """Record one step of task `t` alone (curriculum mode)."""
+        self.running[t] += reward
+        self.succeeded[t] |= bool(success > 0)
+        if done:
+            self.returns[t].append(self.running[t])
+            self.successes[t].append(float(self.succeeded[t]))
+            self.running[t], self.succeeded[t] = 0.0, False
+
+    def discard_task(self, t: int) -> None:
+        self.running[t], self.succeeded[t] = 0.0, False
+
     def add(self, reward, success, done) -> None:
         self.running += reward
         self.succeeded |= success > 0
@@ -100,8 +112,9 @@ class Trainer:
         self.state = shard_tasks(self.sac.init_stacked(k_init, num_tasks), self.mesh)
         per_transition = rb.bytes_per_transition(obs_dim, act_dim)
         self.capacity = replay_capacity_for(cfg, num_tasks, per_transition)
-        replay = rb.init_replay(num_tasks, self.capacity, obs_dim, act_dim)
-        self.replay = shard_tasks(replay, self.mesh)
+        self.replay = create_sharded(
+            lambda: rb.init_replay(num_tasks, self.capacity, obs_dim, act_dim), self.mesh
+        )
         self.replay_bytes = self.capacity * num_tasks * per_transition
         self._act = jax.jit(self._act_impl)
         self._act_deterministic = jax.jit(jax.vmap(self.sac.act_deterministic))
@@ -112,6 +125,7 @@ class Trainer:
         self.stats = EpisodeStats(num_tasks)
         self.env_steps = 0  # per task
         self.update_calls = 0
+        self.act_calls = 0
         self.progress = None
         self.obs = env.reset()
 
@@ -127,7 +141,8 @@ class Trainer:
             if random:
                 action = env.random_actions(self.np_rng)
             else:
-                action = np.asarray(self._act(self.state.actor_params, self.obs, self.env_steps))
+                action = np.asarray(self._act(self.state.actor_params, self.obs, self.act_calls))
+                self.act_calls += 1
                 self._check_finite({"action": action.mean(axis=-1)})
             result = env.step(action)
             self._check_finite({"reward": result.reward, "observation": result.next_obs.sum(-1)})
@@ -159,19 +174,21 @@ class Trainer:
         self._check_finite(metrics)
         return metrics
 
-    def _check_finite(self, values: dict) -> None:
+    def _check_finite(self, values: dict, task: int | None = None) -> None:
+        """Raise `NonFiniteError` naming the task and quantity of the first NaN/inf: `values`
+        are `[T]` arrays, or scalars of task `task`."""
         # Upstream quantities first: a NaN critic loss makes every later loss NaN too.
         order = sorted(values, key=lambda k: METRIC_ORDER.index(k) if k in METRIC_ORDER else 99)
         for name in order:
-            bad = np.flatnonzero(~np.isfinite(np.asarray(values[name])))
+            bad = np.flatnonzero(~np.isfinite(np.atleast_1d(np.asarray(values[name]))))
             if bad.size:
-                task = self.task_names[bad[0]]
+                task = self.task_names[bad[0] if task is None else task]
                 raise NonFiniteError(
                     f"non-finite {name} in task '{task}' after {self.env_steps} env steps per "
                     "task; stopping (everything written so far is kept)"
                 )
 
-    def train_epoch(self) -> dict:
+    def train_epoch(self, epoch: int = 0) -> dict:
         """One parallel-mode epoch: `steps_per_epoch` env steps and matching updates per task."""
         self.stats.clear()
         chunks = [
@@ -207,7 +224,7 @@ class Trainer:
         try:
             self.prefill()
             for epoch in range(cfg.epochs):
-                record = {"epoch": epoch, **self.train_epoch()}
+                record = {"epoch": epoch, **self.train_epoch(epoch)}
                 last = epoch == cfg.epochs - 1
                 if cfg.eval_episodes and (last or (epoch + 1) % max(cfg.eval_every, 1) == 0):
                     record["eval_return"], record["eval_success"] = self.evaluate()
@@ -255,10 +272,19 @@ def _progress(cfg: TrainConfig, num_tasks: int):
     )
 
 
+def make_trainer(cfg: TrainConfig, env: TaskEnv | None = None) -> Trainer:
+    """The trainer of `cfg.algo`: `sac` = parallel mode only, `camrl` = mode-switched CAMRL."""
+    if cfg.algo == "camrl":
+        from camrl_jax.camrl.trainer import CAMRLTrainer
+
+        return CAMRLTrainer(cfg, env)
+    return Trainer(cfg, env)
+
+
 def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
     """Train one run from `cfg` and return its run directory."""
     run_dir = check_run_dir(run_dir_for(validate(cfg, tuple(TASK_SETS))))
-    trainer = Trainer(cfg, env)
+    trainer = make_trainer(cfg, env)
     try:
         return trainer.run(run_dir)
     finally:

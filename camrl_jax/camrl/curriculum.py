@@ -1,0 +1,149 @@
+"""The jitted parts of a curriculum (AMTL) epoch: one call per position, one per training chunk.
+
+`make_position_step` returns the CAMRL bookkeeping of one position as a single compiled call
+(SPEC section 2, steps 1-2): evaluate `J` for every candidate at once, take the argmin over
+`U`, run Frank-Wolfe on the chosen row, record the terms. Sets are masks and the position is
+data, so it compiles once for the whole run. `make_task_step` trains the chosen task alone for
+`G` updates with the regularised actor loss `L + kappa * Omega_t` (SPEC section 6).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from camrl_jax import replay as rb
+from camrl_jax.camrl.frank_wolfe import frank_wolfe_trace
+from camrl_jax.camrl.indicator import IndicatorState, init_indicator
+from camrl_jax.camrl.objective import (
+    NUM_TERMS,
+    ObjectiveConfig,
+    OmegaInputs,
+    objective,
+    objective_terms,
+    omega,
+    position_inputs,
+    select_task,
+)
+from camrl_jax.camrl.stats import RunningStats, init_stats, kendall_weights, update_stats
+from camrl_jax.camrl.transfer import flatten_tasks, similarity
+from camrl_jax.config import CAMRLConfig
+from camrl_jax.sac import SAC
+
+FIXED_LAMBDAS = (1.0, 0.01, 0.01, 0.01, 0.01, 0.01)  # the Kendall fallback, SPEC section 4
+
+
+class CAMRLState(struct.PyTreeNode):
+    """CAMRL's own state: `transfer [T, T]` (B), `performance [T, T]` (p_ij = return of task i's
+    policy on task j, NaN = not measured), the objective terms' history (`[6]`, one record per
+    curriculum position) and the indicator's histories."""
+
+    transfer: jax.Array
+    performance: jax.Array
+    term_stats: RunningStats
+    indicator: IndicatorState
+
+
+def init_camrl_state(num_tasks: int) -> CAMRLState:
+    """`B = I` (Algorithm 1), nothing measured, empty histories."""
+    return CAMRLState(
+        transfer=jnp.eye(num_tasks, dtype=jnp.float32),
+        performance=jnp.full((num_tasks, num_tasks), jnp.nan, jnp.float32),
+        term_stats=init_stats((NUM_TERMS,)),
+        indicator=init_indicator(num_tasks),
+    )
+
+
+class PositionRecord(NamedTuple):
+    """What one position reports: `task []`, `candidates [T]` (J of each candidate, inf outside
+    U), `terms [6]` and `lambdas [6]` (after Frank-Wolfe), `gaps [M]` and `values [M]` (the
+    Frank-Wolfe gap and objective at each iterate)."""
+
+    task: jax.Array
+    candidates: jax.Array
+    terms: jax.Array
+    lambdas: jax.Array
+    gaps: jax.Array
+    values: jax.Array
+
+
+def position_lambdas(term_stats: RunningStats, cfg: CAMRLConfig, has_prior: bool) -> jax.Array:
+    """`lambda [6]`, frozen for the position: Kendall weights from the terms' history (or the
+    fixed fallback), with the ablated ones (and lambda5 without a prior) forced to 0."""
+    if cfg.weights == "kendall":
+        lambdas = kendall_weights(term_stats)
+    else:
+        lambdas = jnp.asarray(FIXED_LAMBDAS, jnp.float32)
+    off = set(cfg.zero_lambdas) | (set() if has_prior else {NUM_TERMS - 1})
+    keep = jnp.asarray([k not in off for k in range(NUM_TERMS)])
+    return jnp.where(keep, lambdas, 0.0)
+
+
+def make_position_step(cfg: CAMRLConfig, has_prior: bool):
+    """Jitted `(camrl, agents, policy_loss [T], prior [T], trained [T], untrained [T],
+    states [M, o]) -> (camrl, PositionRecord, OmegaInputs)`: select `t*` (SPEC 2, step 1),
+    Frank-Wolfe on its row (step 2, Eq. 6), and the inputs of `Omega_{t*}` for its training."""
+    obj_cfg = ObjectiveConfig(cfg.mu1, cfg.mu2, cfg.d)
+
+    def step(camrl: CAMRLState, agents, policy_loss, prior, trained, untrained, states):
+        weights = flatten_tasks(agents.actor_params)
+        sim = similarity(cfg.similarity, agents, states)
+        lambdas = position_lambdas(camrl.term_stats, cfg, has_prior)
+        inp = position_inputs(
+            weights,
+            camrl.transfer,
+            trained,
+            untrained,
+            policy_loss,
+            camrl.performance,
+            sim,
+            prior,
+            lambdas,
+        )
+        task, candidates = select_task(inp, obj_cfg)
+        others = jnp.arange(weights.shape[0]) != task
+        b0 = jnp.where(others, camrl.transfer[task], 0.0)
+        b, gaps, values = frank_wolfe_trace(
+            lambda row: objective(task, row, inp, obj_cfg), b0, cfg.radius, cfg.fw_iters, others
+        )
+        terms = objective_terms(task, b, inp, obj_cfg)
+        transfer = camrl.transfer.at[task].set(jnp.where(others, b, 1.0))
+        camrl = camrl.replace(transfer=transfer, term_stats=update_stats(camrl.term_stats, terms))
+        record = PositionRecord(task, candidates, terms, lambdas, gaps, values)
+        return camrl, record, OmegaInputs(task, weights, transfer, trained, untrained, lambdas)
+
+    return jax.jit(step)
+
+
+def make_regulariser(cfg: CAMRLConfig):
+    """The SAC actor-loss hook `kappa * Omega_t(w_t)` (SPEC section 6), `w_t` = the flattened
+    actor of the task in training."""
+
+    def regulariser(actor_params, policy_loss, inputs: OmegaInputs):
+        return cfg.kappa * omega(ravel_pytree(actor_params)[0], policy_loss, inputs, cfg.mu1)
+
+    return regulariser
+
+
+def make_task_step(sac: SAC, batch_size: int, num_updates: int):
+    """Jitted `(agents [T,...], replay, task, key, omega_inputs) -> (agents, metrics)`: `G`
+    updates of task `task` alone (a traced index, so no recompiles across tasks), sampling
+    only its buffer; the other tasks' agents are untouched. The agents are donated."""
+
+    def step(agents, replay: rb.ReplayState, task, key, omega_inputs):
+        single = jax.tree.map(lambda x: x[task], agents)
+
+        def body(state, k):
+            k_sample, k_update = jax.random.split(k)
+            batch = rb.sample_task(replay, task, k_sample, batch_size)
+            return sac.update(state, batch, k_update, omega_inputs)
+
+        single, metrics = jax.lax.scan(body, single, jax.random.split(key, num_updates))
+        agents = jax.tree.map(lambda xs, x: xs.at[task].set(x), agents, single)
+        return agents, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+    return jax.jit(step, donate_argnums=0)
