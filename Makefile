@@ -6,17 +6,22 @@ STAMP := $(VENV)/.installed
 
 # make experiment options (empty = the default of camrl_jax.config.TrainConfig)
 TASKS ?= mt10
-ALGO ?= sac
+ALGO ?= camrl
 EPOCHS ?=
 SEED ?=
 OUT ?=
 ENVS ?=
+PRESET ?=
+PRIOR ?=
+# make compare options
+ALGOS ?= camrl,sac
+SEEDS ?= 1
 
-EXPERIMENT_ARGS = --tasks $(TASKS) --algo $(ALGO) \
-	$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(SEED),--seed $(SEED)) \
-	$(if $(OUT),--out $(OUT)) $(if $(ENVS),--envs $(ENVS))
+COMMON_ARGS = --tasks $(TASKS) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(OUT),--out $(OUT)) \
+	$(if $(ENVS),--envs $(ENVS)) $(if $(PRESET),--preset $(PRESET)) $(if $(PRIOR),--prior $(PRIOR))
+EXPERIMENT_ARGS = $(COMMON_ARGS) --algo $(ALGO) $(if $(SEED),--seed $(SEED))
 
-.PHONY: setup test experiment bench lint format clean
+.PHONY: setup test experiment compare bench lint format clean
 
 setup: $(STAMP)
 
@@ -34,6 +39,9 @@ test: setup
 
 experiment: setup
 	$(PY) experiments/run.py $(EXPERIMENT_ARGS)
+
+compare: setup
+	$(PY) experiments/compare.py $(COMMON_ARGS) --algos $(ALGOS) --seeds $(SEEDS)
 
 bench: setup
 	$(PY) experiments/bench.py update --tasks 10 --batch 128

@@ -21,7 +21,9 @@ class _OneLineParser(argparse.ArgumentParser):
 def parse_args(argv=None) -> argparse.Namespace:
     p = _OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default="mt10", help="task set: mt10, mt50, mt3, mt1")
-    p.add_argument("--algo", default="sac", help="algorithm: sac")
+    p.add_argument("--algo", default="camrl", help="algorithm: camrl (default), sac")
+    p.add_argument("--preset", default="default", help="CAMRL ablation preset (see README)")
+    p.add_argument("--prior", default="", help="prior difficulty ranking for term5: mt10")
     p.add_argument("--epochs", type=int, help="epochs of steps_per_epoch env steps per task")
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--out", help="run directory (default runs/<tasks>-<algo>-seed<seed>-<time>)")
@@ -37,7 +39,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def config_from_args(args: argparse.Namespace):
-    from camrl_jax.config import SACConfig, TrainConfig
+    from camrl_jax.config import SACConfig, TrainConfig, preset
 
     fields = (
         "tasks",
@@ -54,7 +56,8 @@ def config_from_args(args: argparse.Namespace):
     )
     changes = {f: getattr(args, f) for f in fields if getattr(args, f) not in (None, "")}
     sac = SACConfig() if args.batch_size is None else SACConfig(batch_size=args.batch_size)
-    return TrainConfig(**changes, progress=not args.no_progress, sac=sac)
+    camrl = preset(args.preset, **({"prior": args.prior} if args.prior else {}))
+    return TrainConfig(**changes, progress=not args.no_progress, sac=sac, camrl=camrl)
 
 
 def main(argv=None) -> int:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -30,7 +31,13 @@ from camrl_jax.camrl.objective import (
     select_task,
 )
 from camrl_jax.camrl.stats import RunningStats, init_stats, kendall_weights, update_stats
-from camrl_jax.camrl.transfer import flatten_tasks, similarity
+from camrl_jax.camrl.transfer import (
+    add_task_to_performance,
+    add_task_to_stack,
+    add_task_to_transfer,
+    flatten_tasks,
+    similarity,
+)
 from camrl_jax.config import CAMRLConfig
 from camrl_jax.sac import SAC
 
@@ -56,6 +63,23 @@ def init_camrl_state(num_tasks: int) -> CAMRLState:
         term_stats=init_stats((NUM_TERMS,)),
         indicator=init_indicator(num_tasks),
     )
+
+
+def add_task(agents, camrl: CAMRLState, new_agent, replay: rb.ReplayState | None = None):
+    """A new task (SPEC section 8): every stacked leaf grows by `new_agent` (one task's state,
+    initialised like the others), `B -> [[B, 0], [0, 1]]`, its mutual-evaluation row and column
+    are unmeasured and its histories empty; existing rows, histories and agents are untouched.
+    Returns `(agents, camrl)`, or `(agents, camrl, replay)` with an empty buffer slot added."""
+    empty = lambda tree: jax.tree.map(lambda x: jnp.zeros_like(x[0]), tree)
+    camrl = camrl.replace(
+        transfer=add_task_to_transfer(camrl.transfer),
+        performance=add_task_to_performance(camrl.performance),
+        indicator=add_task_to_stack(camrl.indicator, empty(camrl.indicator)),
+    )
+    agents = add_task_to_stack(agents, new_agent)
+    if replay is None:
+        return agents, camrl
+    return agents, camrl, add_task_to_stack(replay, empty(replay))
 
 
 class PositionRecord(NamedTuple):
@@ -116,6 +140,8 @@ def make_position_step(cfg: CAMRLConfig, has_prior: bool):
         record = PositionRecord(task, candidates, terms, lambdas, gaps, values)
         return camrl, record, OmegaInputs(task, weights, transfer, trained, untrained, lambdas)
 
+    if not jax.config.jax_disable_jit:  # guard: one compilation for the whole run
+        step = chex.assert_max_traces(step, n=1)
     return jax.jit(step)
 
 

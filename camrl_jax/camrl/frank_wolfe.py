@@ -41,13 +41,15 @@ def l1_ball_lmo(
     `mask: [n]` bool or None (all coordinates); returns `s: [n]` with the dtype of `grad`.
     """
     grad = jnp.asarray(grad)
-    allowed = _coordinate_mask(grad, mask)
+    return _lmo(grad, jnp.asarray(radius, grad.dtype), _coordinate_mask(grad, mask))
+
+
+def _lmo(grad: jax.Array, radius: jax.Array, allowed: jax.Array) -> jax.Array:
+    # Few primitives on purpose: with jit disabled every one is dispatched at each FW step.
     masked = jnp.where(allowed, grad, jnp.inf)
     j_star = jnp.argmin(masked)  # first occurrence: ties go to the lowest index
-    vertex = jnp.asarray(radius, grad.dtype) * jax.nn.one_hot(
-        j_star, grad.shape[0], dtype=grad.dtype
-    )
-    return jnp.where(masked[j_star] < 0, vertex, jnp.zeros_like(grad))
+    pick = (jnp.arange(grad.shape[0]) == j_star) & (jnp.min(masked) < 0)
+    return jnp.where(pick, radius, jnp.zeros_like(grad))
 
 
 def _solve(
@@ -58,17 +60,19 @@ def _solve(
     chex.assert_type(b0, float)
     allowed = _coordinate_mask(b0, mask)
     b0 = jnp.where(allowed, b0, jnp.zeros_like(b0))
+    radius = jnp.asarray(radius, b0.dtype)
     value_and_grad = jax.value_and_grad(f)
 
-    def step(b, k):
+    def step(carry, _):
+        b, k = carry
         value, g = value_and_grad(b)
-        s = l1_ball_lmo(g, radius, allowed)
-        gap = jnp.vdot(g, b - s)  # b - s is 0 outside the mask
+        s = _lmo(g, radius, allowed)
+        gap = jnp.sum(g * (b - s))  # b - s is 0 outside the mask
         gamma = 2.0 / (k + 2.0)
-        return b + gamma * (s - b), (gap, value)
+        return (b + gamma * (s - b), k + 1.0), (gap, value)
 
-    steps = jnp.arange(iters, dtype=b0.dtype)
-    b, (gaps, values) = jax.lax.scan(step, b0, steps)
+    # k lives in the carry, not in `xs`: with jit disabled, slicing `xs` compiles once per step.
+    (b, _), (gaps, values) = jax.lax.scan(step, (b0, jnp.zeros((), b0.dtype)), None, iters)
     return b, gaps, values
 
 

@@ -79,7 +79,8 @@ def position_inputs(
 
 
 def _ranking_loss(target_values: jax.Array, b: jax.Array, mask: jax.Array, d: float):
-    """`sum_{j in S} (rank(target)_j - y_j(b))^2` over the index set `S = mask`."""
+    """`sum_{j in S} (rank(target)_j - y_j(b))^2` over `S = mask` minus unmeasured (NaN)."""
+    mask = mask & jnp.isfinite(target_values)
     diff = hard_rank(target_values, mask) - soft_rank(b, d, mask)
     return jnp.sum(jnp.where(mask, diff, 0.0) ** 2)
 

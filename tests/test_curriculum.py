@@ -1,0 +1,134 @@
+"""The curriculum position step (one compiled call) and the single-task regularised update."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY_SAC
+
+from camrl_jax import replay as rb
+from camrl_jax.camrl.curriculum import (
+    init_camrl_state,
+    make_position_step,
+    make_regulariser,
+    make_task_step,
+    position_lambdas,
+)
+from camrl_jax.camrl.stats import init_stats, update_stats
+from camrl_jax.config import CAMRLConfig, SACConfig
+from camrl_jax.sac import make_sac
+
+pytestmark = pytest.mark.pure
+T, OBS, ACT = 3, 5, 2
+
+
+def setup():
+    sac = make_sac(SACConfig(hidden=(16, 16), batch_size=8, independent_init=True), OBS, ACT)
+    agents = sac.init_stacked(jax.random.key(0), T)
+    camrl = init_camrl_state(T)
+    camrl = camrl.replace(performance=camrl.performance.at[0, 1].set(3.0).at[0, 2].set(1.0))
+    return sac, agents, camrl
+
+
+def run_positions(cfg, sac, agents, camrl):
+    step = make_position_step(cfg, has_prior=False)
+    trained, order, records = np.zeros(T, bool), [], []
+    for _ in range(T):
+        camrl, rec, omega_inputs = step(
+            camrl,
+            agents,
+            jnp.array([-1.0, -3.0, -2.0]),
+            jnp.zeros(T),
+            jnp.asarray(trained),
+            jnp.asarray(~trained),
+            jnp.zeros((1, OBS)),
+        )
+        t = int(rec.task)
+        assert not trained[t]
+        trained[t] = True
+        order.append(t)
+        records.append(rec)
+    return camrl, order, records, omega_inputs
+
+
+def test_positions_visit_every_task_once_and_keep_b_feasible():
+    cfg = CAMRLConfig(fw_iters=5)
+    sac, agents, camrl = setup()
+    camrl, order, records, _ = run_positions(cfg, sac, agents, camrl)
+    assert sorted(order) == [0, 1, 2]
+    B = np.asarray(camrl.transfer)
+    np.testing.assert_array_equal(np.diag(B), 1.0)
+    off = B - np.eye(T)
+    assert (off >= -1e-7).all() and (off.sum(axis=1) <= cfg.radius + 1e-6).all()
+    assert not np.allclose(B, np.eye(T))
+    for rec in records:
+        assert rec.gaps.shape == (5,) and rec.values.shape == (5,) and rec.terms.shape == (6,)
+        assert float(rec.lambdas[5]) == 0.0  # no prior
+        assert (np.asarray(rec.gaps) >= -1e-6).all()
+    assert int(camrl.term_stats.count[0]) == T  # one record per position
+
+
+def test_position_step_compiles_once_across_positions_and_epochs():
+    with jax.disable_jit(False):
+        _, agents, camrl = setup()
+        cfg = CAMRLConfig(fw_iters=3)
+        step = make_position_step(cfg, has_prior=False)  # guarded by chex.assert_max_traces(1)
+        for epoch in range(2):
+            trained = np.zeros(T, bool)
+            for _ in range(T):
+                camrl, rec, _ = step(
+                    camrl,
+                    agents,
+                    jnp.full(T, -1.0 - epoch),
+                    jnp.zeros(T),
+                    jnp.asarray(trained),
+                    jnp.asarray(~trained),
+                    jnp.zeros((1, OBS)),
+                )
+                trained[int(rec.task)] = True
+        assert step._cache_size() == 1
+
+
+def test_lambdas_fallback_kendall_and_ablation_zeros():
+    stats = init_stats((6,))
+    np.testing.assert_allclose(
+        position_lambdas(stats, CAMRLConfig(), False), [1.0, 0.01, 0.01, 0.01, 0.01, 0.0]
+    )
+    for x in ([1.0, 2, 3, 4, 5, 6], [3.0, 2, 5, 4, 9, 6]):
+        stats = update_stats(stats, jnp.asarray(x))
+    # each term's two records differ by d: population std d / 2
+    sigma = np.array([2.0, 0, 2, 0, 4, 0]) / 2
+    expected = np.r_[1 / (2 * sigma[0] ** 2 + 0.01), 1 / (4 * sigma[1:] ** 2 + 0.01)]
+    np.testing.assert_allclose(position_lambdas(stats, CAMRLConfig(), True), expected, rtol=1e-5)
+    ablated = position_lambdas(stats, CAMRLConfig(zero_lambdas=(2, 3, 4)), True)
+    np.testing.assert_allclose(ablated[2:5], 0.0)
+    np.testing.assert_allclose(np.asarray(ablated)[[0, 1, 5]], expected[[0, 1, 5]], rtol=1e-5)
+
+
+def test_task_step_updates_only_the_chosen_task():
+    cfg = CAMRLConfig()
+    sac, agents, camrl = setup()
+    *_, omega_inputs = run_positions(CAMRLConfig(fw_iters=2), sac, agents, camrl)
+    sac_reg = make_sac(TINY_SAC, OBS, ACT, regulariser=make_regulariser(cfg))
+    data = rb.Transition(
+        jnp.ones((T, 16, OBS)),
+        jnp.zeros((T, 16, ACT)),
+        jnp.ones((T, 16)),
+        jnp.ones((T, 16, OBS)),
+        jnp.zeros((T, 16)),
+    )
+    replay = rb.insert(rb.init_replay(T, 16, OBS, ACT), data)
+    task = omega_inputs.task
+    before = jax.device_get(agents)
+    step = make_task_step(sac_reg, batch_size=8, num_updates=2)
+    after, metrics = step(agents, replay, task, jax.random.key(1), omega_inputs)
+    t = int(task)
+    for old, new in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+        for other in set(range(T)) - {t}:
+            np.testing.assert_array_equal(new[other], old[other])
+    kernel = lambda s: s.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
+    assert not np.allclose(kernel(after)[t], kernel(before)[t])
+    assert float(metrics["regulariser"]) != 0.0 and np.isfinite(metrics["actor_loss"])
+    assert int(after.steps[t]) == 2 and int(after.steps[(t + 1) % T]) == 0
