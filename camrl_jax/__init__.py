@@ -7,11 +7,14 @@ The public API, short and explicit:
   `make_multitask_step` (G updates of all T tasks in one jitted `lax.scan`), `SACState`;
 - replay: the `replay` module (`init_replay`, `insert`, `sample`, ...);
 - environments: `make_env`, `TASK_SETS`;
+- CAMRL (`camrl_jax.camrl`): `soft_rank`, `hard_rank`, `frank_wolfe`, `l1_ball_lmo`, the
+  objective, the indicator and the curriculum steps;
 - training: `Trainer` and `train` live in `camrl_jax.train`.
 """
 
 from camrl_jax import replay
-from camrl_jax.config import ConfigError, SACConfig, TrainConfig
+from camrl_jax.camrl import frank_wolfe, frank_wolfe_trace, hard_rank, l1_ball_lmo, soft_rank
+from camrl_jax.config import CAMRLConfig, ConfigError, SACConfig, TrainConfig
 from camrl_jax.envs import TASK_SETS, make_env
 from camrl_jax.sac import SACState, make_multitask_step, make_sac
 
@@ -19,12 +22,18 @@ __version__ = "0.1.0"
 
 __all__ = [
     "TASK_SETS",
+    "CAMRLConfig",
     "ConfigError",
     "SACConfig",
     "SACState",
     "TrainConfig",
+    "frank_wolfe",
+    "frank_wolfe_trace",
+    "hard_rank",
+    "l1_ball_lmo",
     "make_env",
     "make_multitask_step",
     "make_sac",
     "replay",
+    "soft_rank",
 ]

@@ -2,10 +2,14 @@
 
     python experiments/bench.py update --tasks 10 --batch 128 [--torch-peer ~/torch-peer/bin/python]
     python experiments/bench.py train --tasks mt10 --seconds 30
+    python experiments/bench.py camrl --tasks 50
 
 `update`: task-updates/s of the jitted T-task SAC update (one update of T tasks = T
 task-updates). With `--torch-peer PYTHON` it also runs `../shared/bench/torch_peer_sac.py`
 with that interpreter right after, in the same run, and reports the ratio.
+
+`camrl`: one curriculum position's bookkeeping (selection + Frank-Wolfe) against the K
+single-task updates that follow it.
 
 `train`: end-to-end env-steps/s of the training loop, with `env_only_steps_per_s` (random
 actions, no learning) and `update_only_steps_per_s` (updates alone, converted to env steps at
@@ -103,6 +107,80 @@ def bench_update(args) -> dict:
     return out
 
 
+def bench_camrl(args) -> dict:
+    """Time of one curriculum position's bookkeeping (selection + Frank-Wolfe, one compiled
+    call) against the K single-task regularised updates that follow it (the update part of the
+    position's training; env stepping only adds to it)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from camrl_jax import replay as rb
+    from camrl_jax.camrl.curriculum import (
+        init_camrl_state,
+        make_position_step,
+        make_regulariser,
+        make_task_step,
+    )
+    from camrl_jax.config import CAMRLConfig, SACConfig
+    from camrl_jax.sac import make_sac
+
+    t, obs_dim, act_dim, k_steps, g = args.tasks, 39, 4, args.steps, 50
+    cfg, sac_cfg = CAMRLConfig(), SACConfig(independent_init=True)
+    agents = make_sac(sac_cfg, obs_dim, act_dim).init_stacked(jax.random.key(0), t)
+    camrl = init_camrl_state(t)
+    rng = np.random.default_rng(0)
+    perf = np.where(rng.uniform(size=(t, t)) < 0.3, rng.normal(size=(t, t)), np.nan)
+    camrl = camrl.replace(performance=jnp.asarray(perf, jnp.float32))
+    position = make_position_step(cfg, has_prior=False)
+    loss, prior, states = (
+        jnp.asarray(rng.normal(size=t), jnp.float32),
+        jnp.zeros(t),
+        jnp.zeros((1, obs_dim)),
+    )
+    trained = np.zeros(t, bool)
+    trained[: t // 2] = True  # mid-epoch: half the tasks trained
+    masks = (jnp.asarray(trained), jnp.asarray(~trained))
+    box = {}
+
+    def run_position():
+        box["out"] = position(camrl, agents, loss, prior, *masks, states)
+        jax.block_until_ready(box["out"])
+
+    calls, pos_s = _timed(run_position, args.seconds)
+    omega_inputs = box["out"][2]
+    data = rb.Transition(
+        jnp.ones((t, 1000, obs_dim)),
+        jnp.zeros((t, 1000, act_dim)),
+        jnp.ones((t, 1000)),
+        jnp.ones((t, 1000, obs_dim)),
+        jnp.zeros((t, 1000)),
+    )
+    replay = rb.ReplayState(data, jnp.zeros(t, jnp.int32), jnp.full(t, 1000, jnp.int32))
+    sac_reg = make_sac(sac_cfg, obs_dim, act_dim, make_regulariser(cfg))
+    task_step = make_task_step(sac_reg, sac_cfg.batch_size, g)
+    box["agents"] = agents
+
+    def run_training():  # K updates of one task, as after one position
+        for i in range(k_steps // g):
+            box["agents"], m = task_step(
+                box["agents"], replay, omega_inputs.task, jax.random.key(i), omega_inputs
+            )
+        jax.block_until_ready(m)
+
+    train_calls, train_s = _timed(run_training, args.seconds)
+    position_ms, training_ms = 1e3 * pos_s / calls, 1e3 * train_s / train_calls
+    return {
+        "bench": "camrl",
+        "tasks": t,
+        "fw_iters": cfg.fw_iters,
+        "k_steps": k_steps,
+        "position_ms": round(position_ms, 2),
+        "task_training_updates_ms": round(training_ms, 1),
+        "position_fraction_of_training": round(position_ms / training_ms, 4),
+    }
+
+
 def bench_train(args) -> dict:
     import jax
     import numpy as np
@@ -165,6 +243,11 @@ def main(argv=None) -> int:
     u.add_argument("--seconds", type=float, default=20.0)
     u.add_argument("--devices", type=int, default=None, help="task-axis devices (default all)")
     u.add_argument("--torch-peer", help="python of a venv with torch: also run the torch peer")
+    c = sub.add_parser("camrl", help="curriculum position bookkeeping vs the K-step training")
+    c.add_argument("--tasks", type=int, default=50)
+    c.add_argument("--steps", type=int, default=500, help="K env steps (= updates) per task")
+    c.add_argument("--seconds", type=float, default=10.0)
+    c.add_argument("--devices", type=int, default=None)
     t = sub.add_parser("train", help="end-to-end env-steps/s against env-only and update-only")
     t.add_argument("--tasks", default="mt10")
     t.add_argument("--envs", default="async")
@@ -173,7 +256,8 @@ def main(argv=None) -> int:
     t.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
     args = p.parse_args(argv)
     use_all_cpu_cores(args.devices)
-    result = bench_update(args) if args.bench == "update" else bench_train(args)
+    run = {"update": bench_update, "camrl": bench_camrl, "train": bench_train}[args.bench]
+    result = run(args)
     print(json.dumps(result))
     return 0
 

@@ -92,3 +92,16 @@ def test_presets_and_their_errors():
 def test_prior_mt10_needs_its_tasks():
     with pytest.raises(ValueError, match="prior 'mt10' has no rank for task"):
         CAMRLTrainer(camrl_config(prior="mt10"), env=FakeTaskEnv())
+
+
+def test_position_step_compiles_once_over_a_real_run():
+    """Jitted run (the guard in make_position_step raises on a retrace): curriculum epochs
+    separated by parallel ones and mutual evaluations keep one compilation."""
+    import jax
+
+    with jax.disable_jit(False):
+        trainer = CAMRLTrainer(camrl_config(always_curriculum=True), env=FakeTaskEnv())
+        trainer.prefill()
+        for epoch in range(3):
+            trainer.train_epoch(epoch)
+        assert trainer._position._cache_size() == 1

@@ -49,3 +49,26 @@ def test_bad_input_from_the_command_line_has_no_traceback():
     assert proc.stderr.strip().splitlines() == [
         "error: unknown task set 'nope'; valid choices: mt1, mt3, mt10, mt50"
     ]
+
+
+def test_importing_the_package_does_not_start_jax():
+    """Entry points choose the host device count after import; that needs a cold backend."""
+    code = "import camrl_jax, camrl_jax.train; from jax._src import xla_bridge; " \
+           "assert not xla_bridge._backends, 'backend initialised at import'"
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+def test_compare_table_marks_the_best_and_reports_standard_errors(tmp_path):
+    import compare
+    import numpy as np
+
+    results = {
+        "camrl": (np.array([[10.0, 1.0], [14.0, 3.0]]), np.array([[1.0, 0.0], [1.0, 0.0]])),
+        "sac": (np.array([[8.0, 5.0], [8.0, 7.0]]), np.array([[0.0, 1.0], [1.0, 1.0]])),
+    }
+    text = compare.write_table(tmp_path, ["a", "b"], results, "test budget")
+    # task a: camrl 12 (se 2 / sqrt 2 * sqrt 2 = 2) beats sac 8 (0); task b: sac 6 (1) wins
+    assert "| a | **12.0 (2.0)** | 8.0 (0.0) |" in text
+    assert "| b | 2.0 (1.0) | **6.0 (1.0)** |" in text
+    assert "| a | 1.00 (0.00) | 0.50 (0.50) |" in text
+    assert (tmp_path / "compare.csv").read_text().splitlines()[0].startswith("task,camrl_return")

@@ -13,6 +13,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax import replay as rb
 from camrl_jax.camrl.curriculum import (
@@ -35,7 +36,10 @@ class CAMRLTrainer(Trainer):
     def __init__(self, cfg: TrainConfig, env: TaskEnv | None = None):
         super().__init__(cfg, env)
         c, num_tasks = cfg.camrl, self.env.num_tasks
-        self.camrl = init_camrl_state(num_tasks)
+        # Replicated on the task mesh, so that jitted outputs and inputs keep one sharding and
+        # the position step compiles once (its trace guard checks this).
+        self._replicated = NamedSharding(self.mesh, PartitionSpec())
+        self.camrl = jax.device_put(init_camrl_state(num_tasks), self._replicated)
         self.prior = jnp.asarray(
             load_prior(c.prior, self.task_names) if c.prior else np.zeros(num_tasks, np.float32)
         )
@@ -169,7 +173,8 @@ class CAMRLTrainer(Trainer):
                 performance[policy, task], n = self.policy_on_task(policy, task)
                 steps += n
             pairs.append([i, j])
-        self.camrl = self.camrl.replace(performance=jnp.asarray(performance))
+        performance = jax.device_put(jnp.asarray(performance), self._replicated)
+        self.camrl = self.camrl.replace(performance=performance)
         return {"mutual_pairs": pairs, "mutual_eval_steps": steps, "performance": performance}
 
     def policy_on_task(self, policy: int, task: int) -> tuple[float, int]:
