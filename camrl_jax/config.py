@@ -144,6 +144,11 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
         raise ConfigError(f"invalid sac.tau={s.tau!r}; it must lie in (0, 1]")
     if not s.hidden or any(not isinstance(h, int) or h <= 0 for h in s.hidden):
         raise ConfigError(f"invalid sac.hidden={s.hidden!r}; it must be positive integers")
+    if cfg.steps_per_epoch % cfg.update_every:
+        raise ConfigError(
+            f"invalid update_every={cfg.update_every}; it must divide "
+            f"steps_per_epoch={cfg.steps_per_epoch}"
+        )
     _validate_camrl(cfg.camrl)
     if cfg.prefill < s.batch_size:
         raise ConfigError(

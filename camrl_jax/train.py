@@ -96,11 +96,6 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, env: TaskEnv | None = None):
         self.cfg = validate(cfg, tuple(TASK_SETS))
-        if cfg.steps_per_epoch % cfg.update_every:
-            raise ConfigError(
-                f"invalid update_every={cfg.update_every}; it must divide "
-                f"steps_per_epoch={cfg.steps_per_epoch}"
-            )
         # Build the environments before JAX starts its threads (async workers fork).
         self.env = env or make_env(cfg.tasks, seed=cfg.seed, vector_strategy=cfg.envs)
         env = self.env

@@ -53,8 +53,10 @@ def test_bad_input_from_the_command_line_has_no_traceback():
 
 def test_importing_the_package_does_not_start_jax():
     """Entry points choose the host device count after import; that needs a cold backend."""
-    code = "import camrl_jax, camrl_jax.train; from jax._src import xla_bridge; " \
-           "assert not xla_bridge._backends, 'backend initialised at import'"
+    code = (
+        "import camrl_jax, camrl_jax.train; from jax._src import xla_bridge; "
+        "assert not xla_bridge._backends, 'backend initialised at import'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 

@@ -35,6 +35,13 @@ class CAMRLTrainer(Trainer):
 
     def __init__(self, cfg: TrainConfig, env: TaskEnv | None = None):
         super().__init__(cfg, env)
+        try:
+            self._init_camrl(cfg)
+        except Exception:
+            self.env.close()  # no orphaned environment workers
+            raise
+
+    def _init_camrl(self, cfg: TrainConfig) -> None:
         c, num_tasks = cfg.camrl, self.env.num_tasks
         # Replicated on the task mesh, so that jitted outputs and inputs keep one sharding and
         # the position step compiles once (its trace guard checks this).
