@@ -19,13 +19,16 @@ _SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
 def use_all_cpu_cores(num_devices: int | None = None) -> None:
     """Ask for `num_devices` (default: one per usable core) single-threaded host devices.
 
-    Must run before JAX initialises its backend. Leaves alone a device count or thread setting
-    the user chose (`XLA_FLAGS`, `JAX_NUM_CPU_DEVICES`).
+    Takes effect only before JAX initialises its backend (later it changes nothing). Leaves
+    alone a device count or thread setting the user chose (`XLA_FLAGS`, `JAX_NUM_CPU_DEVICES`).
     """
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags or "JAX_NUM_CPU_DEVICES" in os.environ:
         return
-    jax.config.update("jax_num_cpu_devices", num_devices or len(os.sched_getaffinity(0)))
+    try:
+        jax.config.update("jax_num_cpu_devices", num_devices or len(os.sched_getaffinity(0)))
+    except RuntimeError:  # JAX already started in this process (e.g. under pytest): keep it
+        return
     if "intra_op_parallelism_threads" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {_SINGLE_THREAD}".strip()
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import datetime as dt
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -21,13 +22,19 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from run import _OneLineParser
 
-from camrl_jax.sharding import use_all_cpu_cores
-
 
 def final_eval(run_dir: Path) -> dict:
     """The last record with an evaluation of a run directory."""
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     return [r for r in records if r.get("eval_return") is not None][-1]
+
+
+def finished(run_dir: Path, epochs: int) -> bool:
+    """Whether `run_dir` holds a complete run of `epochs` epochs (then compare reuses it)."""
+    path = run_dir / "metrics.jsonl"
+    if not path.exists() or not path.read_text().strip():
+        return False
+    return json.loads(path.read_text().splitlines()[-1])["epoch"] == epochs - 1
 
 
 def mean_se(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -91,16 +98,16 @@ def main(argv=None) -> int:
     p.add_argument("--prior", default="")
     p.add_argument("--out", help="default runs/compare-<tasks>-<time>")
     args = p.parse_args(argv)
-    use_all_cpu_cores()
     from camrl_jax.config import ConfigError, TrainConfig, preset, validate
     from camrl_jax.envs import TASK_SETS
-    from camrl_jax.train import NonFiniteError, train
 
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out or f"runs/compare-{args.tasks}-{stamp}")
     try:
         camrl = preset(args.preset, **({"prior": args.prior} if args.prior else {}))
         base = {k: v for k, v in (("epochs", args.epochs), ("envs", args.envs)) if v}
+        if args.seeds < 1:
+            raise ConfigError(f"invalid seeds={args.seeds}; it must be at least 1")
         configs = {
             (algo, seed): validate(
                 TrainConfig(
@@ -116,13 +123,35 @@ def main(argv=None) -> int:
             for algo in args.algos.split(",")
             for seed in range(args.seeds)
         }
-        if args.seeds < 1:
-            raise ConfigError(f"invalid seeds={args.seeds}; it must be at least 1")
-        for cfg in configs.values():
-            train(cfg)
-    except (ConfigError, NonFiniteError) as e:
+    except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2 if isinstance(e, ConfigError) else 1
+        return 2
+    # One process per run: each gets a fresh JAX runtime and forks its env workers cleanly.
+    for (algo, seed), cfg in configs.items():
+        if finished(Path(cfg.out), cfg.epochs):
+            print(f"{algo} seed {seed}: using the finished run in {cfg.out}")
+            continue
+        cmd = [
+            sys.executable,
+            str(Path(__file__).parent / "run.py"),
+            "--tasks",
+            args.tasks,
+            "--algo",
+            algo,
+            "--seed",
+            str(seed),
+            "--out",
+            cfg.out,
+            "--preset",
+            args.preset,
+            *(["--prior", args.prior] if args.prior else []),
+            *(["--epochs", str(args.epochs)] if args.epochs else []),
+            *(["--envs", args.envs] if args.envs else []),
+        ]
+        code = subprocess.run(cmd).returncode
+        if code:
+            print(f"error: run {algo} seed {seed} failed (exit code {code})", file=sys.stderr)
+            return code
     results, names = {}, None
     for algo in args.algos.split(","):
         evals = [final_eval(out / algo / f"seed{s}") for s in range(args.seeds)]

@@ -95,8 +95,8 @@ def test_prior_mt10_needs_its_tasks():
 
 
 def test_position_step_compiles_once_over_a_real_run():
-    """Jitted run (the guard in make_position_step raises on a retrace): curriculum epochs
-    separated by parallel ones and mutual evaluations keep one compilation."""
+    """Jitted run: curriculum epochs separated by parallel ones and mutual evaluations keep
+    one compilation of the position step (its inputs keep their shapes and shardings)."""
     import jax
 
     with jax.disable_jit(False):
@@ -104,4 +104,4 @@ def test_position_step_compiles_once_over_a_real_run():
         trainer.prefill()
         for epoch in range(3):
             trainer.train_epoch(epoch)
-        assert trainer._position._cache_size() == 1
+        assert trainer._position.trace_counter.n == 1 and trainer._position._cache_size() == 1

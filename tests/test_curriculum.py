@@ -74,7 +74,7 @@ def test_position_step_compiles_once_across_positions_and_epochs():
     with jax.disable_jit(False):
         _, agents, camrl = setup()
         cfg = CAMRLConfig(fw_iters=3)
-        step = make_position_step(cfg, has_prior=False)  # guarded by chex.assert_max_traces(1)
+        step = make_position_step(cfg, has_prior=False)
         for epoch in range(2):
             trained = np.zeros(T, bool)
             for _ in range(T):
@@ -88,7 +88,7 @@ def test_position_step_compiles_once_across_positions_and_epochs():
                     jnp.zeros((1, OBS)),
                 )
                 trained[int(rec.task)] = True
-        assert step._cache_size() == 1
+        assert step.trace_counter.n == 1 and step._cache_size() == 1
 
 
 def test_lambdas_fallback_kendall_and_ablation_zeros():

@@ -9,9 +9,10 @@ data, so it compiles once for the whole run. `make_task_step` trains the chosen 
 
 from __future__ import annotations
 
+import functools
+import warnings
 from typing import NamedTuple
 
-import chex
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -140,9 +141,36 @@ def make_position_step(cfg: CAMRLConfig, has_prior: bool):
         record = PositionRecord(task, candidates, terms, lambdas, gaps, values)
         return camrl, record, OmegaInputs(task, weights, transfer, trained, untrained, lambdas)
 
-    if not jax.config.jax_disable_jit:  # guard: one compilation for the whole run
-        step = chex.assert_max_traces(step, n=1)
-    return jax.jit(step)
+    return _jit_counting_traces(step, "the curriculum position step")
+
+
+class TraceCounter:
+    """How many times a jitted function was traced (`n`); jit disabled: not counted."""
+
+    def __init__(self):
+        self.n = 0
+
+
+def _jit_counting_traces(fn, what: str):
+    """`jax.jit(fn)` with a live `trace_counter`; a second trace warns. The position step must
+    compile once per run (its tests assert `trace_counter.n == 1`)."""
+    counter = TraceCounter()
+
+    @functools.wraps(fn)
+    def counted(*args):
+        if not jax.config.jax_disable_jit:
+            counter.n += 1
+            if counter.n == 2:
+                warnings.warn(
+                    f"{what} was traced again; a recompilation per position costs time "
+                    "(check the shapes, dtypes and shardings of its inputs)",
+                    stacklevel=2,
+                )
+        return fn(*args)
+
+    jitted = jax.jit(counted)
+    jitted.trace_counter = counter
+    return jitted
 
 
 def make_regulariser(cfg: CAMRLConfig):
