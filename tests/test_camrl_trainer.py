@@ -49,6 +49,15 @@ def test_curriculum_epoch_trains_each_task_alone_for_k_steps():
     assert np.isfinite(record["actor_loss"]).all() and len(record["critic_loss"]) == 3
 
 
+def test_single_task_transitions_chain_obs_to_next_obs():
+    trainer = CAMRLTrainer(camrl_config(), env=FakeTaskEnv(horizon=50))
+    batch = trainer.collect_task(1, 5)
+    assert batch.obs.shape == (5, 5) and batch.action.shape == (5, 2)
+    np.testing.assert_allclose(batch.next_obs[:-1], batch.obs[1:])
+    assert not np.allclose(batch.obs[0], batch.obs[1])
+    np.testing.assert_allclose(trainer.obs[1], batch.next_obs[-1])
+
+
 def test_end_to_end_records_modes_order_terms_and_a_feasible_b(tmp_path):
     cfg = camrl_config(always_curriculum=True).replace(out=str(tmp_path / "run"), epochs=2)
     run_dir = train(cfg, env=FakeTaskEnv())

@@ -155,7 +155,7 @@ class CAMRLTrainer(Trainer):
         """Step task `t`'s environment alone `num_steps` times: host arrays `[n, ...]`."""
         steps = []
         for _ in range(num_steps):
-            obs = self.obs[t]
+            obs = self.obs[t].copy()  # self.obs[t] is overwritten in place below
             action = np.asarray(self._act_one(self.state.actor_params, t, obs, self.act_calls))
             self.act_calls += 1
             result = self.env.step_task(t, action)
