@@ -68,7 +68,8 @@ def make_metaworld_env(name: str, *, seed: int, vector_strategy: str = "async") 
 
 
 def _float32(x: Any) -> np.ndarray:
-    return np.asarray(x, dtype=np.float32)
+    """A float32 copy: never a view of a vector env's (shared-memory) buffer."""
+    return np.array(x, dtype=np.float32)
 
 
 def _masked(info: dict[str, Any], key: str, i: int) -> Any:
