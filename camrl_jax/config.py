@@ -90,7 +90,7 @@ class TrainConfig:
 
     tasks: str = "mt10"  # task set name (see camrl_jax.envs.TASK_SETS)
     algo: str = "camrl"  # one of ALGOS
-    epochs: int = 250  # each epoch = `steps_per_epoch` env steps per task
+    epochs: int = 150  # each epoch = `steps_per_epoch` env steps per task
     steps_per_epoch: int = 500  # K; one Meta-World episode
     prefill: int = 5000  # random-action steps per task before the first epoch
     updates_per_step: int = 1  # gradient updates per env step per task (update-to-data ratio)
