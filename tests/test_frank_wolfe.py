@@ -157,10 +157,9 @@ def test_fw_converges_to_euclidean_projection():
         ]
     )
 
-    # With jit disabled the scan runs step by step in Python (~10 ms a step here, whatever the
-    # size), so that mode checks the same tolerance after fewer steps; 100 steps already reach
-    # 5e-4 and 2000 reach 4e-5.
-    iters = 2000 if jit_enabled() else 500
+    # 2000 iterations in both modes (the acceptance criterion); 100 already reach 5e-4. With jit
+    # disabled the scan runs step by step in Python, about 10-20 s here.
+    iters = 2000
 
     def solve(y):  # one vmapped solve for the three cases
         return frank_wolfe(functools.partial(squared_distance, y=y), jnp.zeros(4), RADIUS, iters)
@@ -171,7 +170,7 @@ def test_fw_converges_to_euclidean_projection():
     )
     np.testing.assert_allclose(expected, np.stack([project(y) for y in np.asarray(ys)]), atol=1e-7)
     np.testing.assert_allclose(b, expected, atol=1e-3)
-    np.testing.assert_allclose(b, expected, atol=1e-4 if jit_enabled() else 3e-4)
+    np.testing.assert_allclose(b, expected, atol=1e-4)
     assert np.all(np.asarray(gaps)[:, -1] < 2e-5)
 
 
