@@ -24,6 +24,8 @@ import run  # noqa: E402
         (["--epochs", "ten"], ["--epochs", "'ten'"]),
         (["--seed", "-1"], ["seed=-1"]),
         (["--batch-size", "0"], ["batch_size=0"]),
+        (["--preset", "nope"], ["'nope'", "no_mode_switch", "lambda4_0"]),
+        (["--prior", "mt99"], ["'mt99'", "mt10"]),
     ],
 )
 def test_bad_input_is_one_line_with_exit_code_2(argv, expected, capsys, tmp_path):
