@@ -18,15 +18,9 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from camrl_jax.camrl.ranking import index_set
+
 Objective = Callable[[jax.Array], jax.Array]
-
-
-def _coordinate_mask(b: jax.Array, mask: jax.Array | None) -> jax.Array:
-    chex.assert_rank(b, 1)
-    if mask is None:
-        return jnp.ones(b.shape, bool)
-    chex.assert_shape(mask, b.shape)
-    return jnp.asarray(mask, bool)
 
 
 def l1_ball_lmo(
@@ -41,7 +35,7 @@ def l1_ball_lmo(
     `mask: [n]` bool or None (all coordinates); returns `s: [n]` with the dtype of `grad`.
     """
     grad = jnp.asarray(grad)
-    return _lmo(grad, jnp.asarray(radius, grad.dtype), _coordinate_mask(grad, mask))
+    return _lmo(grad, jnp.asarray(radius, grad.dtype), index_set(grad, mask))
 
 
 def _lmo(grad: jax.Array, radius: jax.Array, allowed: jax.Array) -> jax.Array:
@@ -58,7 +52,7 @@ def _solve(
     """The shared Frank–Wolfe loop: returns `(b_iters, gaps [iters], values [iters])`."""
     b0 = jnp.asarray(b0)
     chex.assert_type(b0, float)
-    allowed = _coordinate_mask(b0, mask)
+    allowed = index_set(b0, mask)
     b0 = jnp.where(allowed, b0, jnp.zeros_like(b0))
     radius = jnp.asarray(radius, b0.dtype)
     value_and_grad = jax.value_and_grad(f)

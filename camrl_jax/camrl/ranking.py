@@ -25,7 +25,8 @@ def sigma_d(x: jax.Array, d: jax.Array | float) -> jax.Array:
     return 0.5 * jnp.tanh(d * x) + 0.5
 
 
-def _index_set(values: jax.Array, mask: jax.Array | None) -> jax.Array:
+def index_set(values: jax.Array, mask: jax.Array | None) -> jax.Array:
+    """The boolean index set `[n]` of a 1-D `values`: `mask`, or every entry if None."""
     chex.assert_rank(values, 1)
     if mask is None:
         return jnp.ones(values.shape, bool)
@@ -50,7 +51,7 @@ def soft_rank(values: jax.Array, d: jax.Array | float, mask: jax.Array | None = 
     (may be traced), `mask: [n]` bool or None (all of `[n]`); returns `[n]`.
     """
     values = jnp.asarray(values)
-    in_set = _index_set(values, mask)
+    in_set = index_set(values, mask)
     # Clean excluded entries first so that NaN/inf there cannot reach the gradient.
     v = jnp.where(in_set, values, jnp.zeros_like(values))
     steps = sigma_d(v[None, :] - v[:, None], d)  # [j, s]
@@ -71,7 +72,7 @@ def hard_rank(values: jax.Array, mask: jax.Array | None = None) -> jax.Array:
     values = jnp.asarray(values)
     dtype = values.dtype if jnp.issubdtype(values.dtype, jnp.floating) else jnp.float32
     values = values.astype(dtype)
-    in_set = _index_set(values, mask) & ~jnp.isnan(values)
+    in_set = index_set(values, mask) & ~jnp.isnan(values)
     v = jnp.where(in_set, values, jnp.zeros_like(values))  # NaN never reaches a comparison
     pairs = _pair_mask(in_set)
     above = jnp.sum(pairs & (v[None, :] > v[:, None]), axis=1)
