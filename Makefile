@@ -20,6 +20,7 @@ RESUME ?=
 ALGOS ?= camrl,sac
 SEEDS ?= 1
 PRESETS ?=
+DISTRAL_GRID ?=
 # make figures: one or more run directories (seeds of one configuration)
 RUN ?=
 
@@ -54,7 +55,7 @@ experiment: setup
 
 compare: setup
 	$(PY) experiments/compare.py $(COMMON_ARGS) --algos $(ALGOS) --seeds $(SEEDS) \
-		$(if $(PRESETS),--presets $(PRESETS))
+		$(if $(PRESETS),--presets $(PRESETS)) $(if $(filter 1,$(DISTRAL_GRID)),--distral-grid)
 
 figures: setup
 	$(PY) experiments/figures.py $(RUN)

@@ -10,7 +10,8 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
-ALGOS = ("camrl", "sac")
+# Algorithms (`ALGO=`): CAMRL, the paper's baselines (camrl_jax.baselines), independent SAC.
+ALGOS = ("camrl", "sac", "ac", "mtsac", "mhsac", "pcgrad", "distral", "softmodule", "yolor")
 ENV_STRATEGIES = ("async", "sync")
 # Training curricula of a suite's tasks: "" = the suite's default (MiniGrid: mrcl, else none).
 CURRICULA = ("", "mrcl", "none")
@@ -37,6 +38,34 @@ class SACConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     independent_init: bool = False  # default: all tasks start from the same parameters
+
+
+@dataclass(frozen=True)
+class ACConfig:
+    """`ALGO=ac`, the paper's "Single AC": n-step advantage actor-critic per task (on-policy).
+
+    The networks are SAC's (`SACConfig.hidden`, the paper's architecture) with a state-value
+    critic; `SACConfig.gamma` is the discount."""
+
+    lr: float = 7e-4  # Adam, actor and critic
+    n_steps: int = 5  # rollout length per task between two updates
+    entropy_coef: float = 0.01  # weight of the policy's entropy bonus
+    value_coef: float = 0.5  # weight of the value loss
+    max_grad_norm: float = 0.5  # global-norm gradient clipping (0 = off)
+
+
+@dataclass(frozen=True)
+class DistralConfig:
+    """`ALGO=distral` (Teh et al. 2017) in its SAC form: the regularised reward is
+    `r + (alpha / beta) log pi_0(a|s) - (1 / beta) log pi_i(a|s)`."""
+
+    alpha: float = 0.5  # the paper's implementation details
+    inv_beta: float = 1e-3  # 1/beta, the entropy cost (the grid's centre)
+    lr: float = 4e-4  # epsilon, the initial learning rate (the grid's centre)
+
+
+# The paper's Distral grid: (1/beta, epsilon) in {3e-4, 1e-3, 3e-3} x {2e-4, 4e-4, 8e-4}.
+DISTRAL_GRID = tuple((b, e) for b in (3e-4, 1e-3, 3e-3) for e in (2e-4, 4e-4, 8e-4))
 
 
 @dataclass(frozen=True)
@@ -114,6 +143,8 @@ class TrainConfig:
     progress: bool = True  # show a progress bar
     sac: SACConfig = field(default_factory=SACConfig)
     camrl: CAMRLConfig = field(default_factory=CAMRLConfig)
+    ac: ACConfig = field(default_factory=ACConfig)
+    distral: DistralConfig = field(default_factory=DistralConfig)
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
@@ -166,6 +197,18 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             f"steps_per_epoch={cfg.steps_per_epoch}"
         )
     _validate_camrl(cfg.camrl)
+    for name in ("lr", "n_steps"):
+        _positive(f"ac.{name}", getattr(cfg.ac, name))
+    for name in ("entropy_coef", "value_coef", "max_grad_norm"):
+        _positive(f"ac.{name}", getattr(cfg.ac, name), allow_zero=True)
+    if not isinstance(cfg.ac.n_steps, int):
+        raise ConfigError(f"invalid ac.n_steps={cfg.ac.n_steps!r}; it must be an integer")
+    if cfg.algo == "ac" and cfg.update_every % cfg.ac.n_steps:
+        raise ConfigError(
+            f"invalid ac.n_steps={cfg.ac.n_steps}; it must divide update_every={cfg.update_every}"
+        )
+    for name in ("alpha", "inv_beta", "lr"):
+        _positive(f"distral.{name}", getattr(cfg.distral, name))
     if cfg.prefill < s.batch_size:
         raise ConfigError(
             f"invalid prefill={cfg.prefill}; it must be at least the batch size {s.batch_size}"

@@ -22,7 +22,6 @@ import numpy as np
 from camrl_jax import replay as rb
 from camrl_jax.camrl.curriculum import make_task_update
 from camrl_jax.camrl.trainer import CAMRLTrainer
-from camrl_jax.sac import make_multitask_update
 from camrl_jax.sharding import shard_tasks
 from camrl_jax.train import Trainer
 
@@ -44,9 +43,9 @@ class OnDeviceLoop:
         env.env_state = shard_tasks(env.env_state, self.mesh)
         num_updates = cfg.update_every * cfg.updates_per_step
         chunks = cfg.steps_per_epoch // cfg.update_every
-        update = make_multitask_update(self.sac, cfg.sac.batch_size, num_updates)
+        update = self.agent.make_update(cfg.sac.batch_size, num_updates)
         step_env, n = self.device_env.step, cfg.update_every
-        act_key, update_key, sac = self.act_key, self.update_key, self.sac
+        act_key, update_key, agent = self.act_key, self.update_key, self.agent
 
         def collect(state, env_state, act_calls):
             """`n` steps of all tasks: transitions `[T, n, ...]` and per-step outputs `[n, T]`."""
@@ -54,9 +53,7 @@ class OnDeviceLoop:
             def body(carry, i):
                 env_state = carry
                 keys = jax.random.split(jax.random.fold_in(act_key, act_calls + i), env.num_tasks)
-                action = jax.vmap(sac.act)(
-                    state.actor_params, env_state.obs, keys, state.action_mask
-                )
+                action = agent.act(state, env_state.obs, keys)
                 new_state, out = step_env(env_state, action)
                 terminal = out.terminated.astype(jnp.float32)
                 transition = rb.Transition(
@@ -169,11 +166,11 @@ class OnDeviceLoop:
         """Scan `episodes * max_episode_steps` steps (enough for `episodes` episodes of every
         task) and average the first `episodes` finished ones: `(return [T], success [T])`."""
         num_tasks = self.env.num_tasks
-        act = jax.vmap(self.sac.act_deterministic)
+        act = self.agent.act_deterministic
 
         def body(carry, _):
             env_state, running, succeeded, done_count, total, total_success = carry
-            action = act(state.actor_params, env_state.obs, state.action_mask)
+            action = act(state, env_state.obs)
             env_state, out = self.device_env.step(env_state, action)
             running = running + out.reward
             succeeded = succeeded | (out.success > 0)
@@ -210,7 +207,7 @@ def _step_record(out, action) -> dict:
 
 
 class OnDeviceTrainer(OnDeviceLoop, Trainer):
-    """`ALGO=sac` on a pure-JAX suite, with the epoch on device."""
+    """Every replay-based algorithm but CAMRL on a pure-JAX suite, with the epoch on device."""
 
     def __init__(self, cfg, env=None, **kwargs):
         super().__init__(cfg, env, **kwargs)

@@ -50,3 +50,8 @@ def create_sharded(fn, mesh: Mesh):
     """Build the `[T, ...]` tree `fn()` directly split over `mesh`, so each device allocates only
     its own shard (no whole copy first: the replay buffer is the run's largest allocation)."""
     return jax.jit(fn, out_shardings=NamedSharding(mesh, PartitionSpec(AXIS)))()
+
+
+def replicate(tree, mesh: Mesh):
+    """Place every leaf of `tree` whole on each device of `mesh` (a shared network's state)."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

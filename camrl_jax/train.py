@@ -2,8 +2,10 @@
 
 Parallel mode (SPEC section 2) trains every task together: each chunk of `update_every` env
 steps per task is inserted into the replay buffer in one call, then `update_every *
-updates_per_step` vmapped SAC updates run in one jitted `lax.scan`. This is `ALGO=sac`, the
-paper's "Single SAC" row: T independent agents, no term couples tasks.
+updates_per_step` updates of the run's `Agent` (`camrl_jax.agents`) run in one jitted call.
+With `ALGO=sac` that is the paper's "Single SAC" row: T independent vmapped SAC agents, no term
+couples tasks; the off-policy baselines (`mtsac`, `mhsac`, `pcgrad`, `distral`, `softmodule`,
+`yolor`) are other agents in the same loop. `ALGO=ac` is on-policy (`camrl_jax.on_policy`).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import jax
 import numpy as np
 
 from camrl_jax import replay as rb
+from camrl_jax.agents import make_agent
 from camrl_jax.checkpoint import (
     Checkpointer,
     abstract,
@@ -32,8 +35,7 @@ from camrl_jax.envs import TASK_SETS, TaskEnv, make_env
 from camrl_jax.evaluate import evaluate
 from camrl_jax.logging import RunLogger
 from camrl_jax.results import write_results
-from camrl_jax.sac import make_multitask_step, make_sac
-from camrl_jax.sharding import create_sharded, shard_tasks, task_mesh
+from camrl_jax.sharding import create_sharded, task_mesh
 
 METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_loss", "alpha")
 # Config fields a resumed run may change (the rest must equal the checkpoint's).
@@ -131,25 +133,15 @@ class Trainer:
         )
         env = self.env
         self.task_names = tuple(env.task_names)
-        num_tasks, obs_dim, act_dim = env.num_tasks, env.obs_dim, env.act_dim
+        num_tasks = env.num_tasks
         self.mesh = task_mesh(num_tasks)
-        self.sac = make_agent(cfg, env)
+        self.agent = self.build_agent()
         k_init, self.act_key, self.update_key = jax.random.split(jax.random.key(cfg.seed), 3)
-        state = self.sac.init_stacked(k_init, num_tasks, env.action_mask)
-        self.state = shard_tasks(state, self.mesh)
-        buffer = dict(discrete=env.discrete, obs_dtype=env.obs_dtype)
-        per_transition = rb.bytes_per_transition(obs_dim, act_dim, **buffer)
-        self.capacity = replay_capacity or replay_capacity_for(cfg, num_tasks, per_transition)
-        self.replay = create_sharded(
-            lambda: rb.init_replay(num_tasks, self.capacity, obs_dim, act_dim, **buffer),
-            self.mesh,
-        )
-        self.replay_bytes = self.capacity * num_tasks * per_transition
+        state = self.agent.init(k_init, num_tasks, env.action_mask)
+        self.state = self.agent.shard(state, self.mesh)
+        self._init_storage(replay_capacity)
         self._act = jax.jit(self._act_impl)
-        self._act_deterministic = jax.jit(jax.vmap(self.sac.act_deterministic))
-        self._insert = jax.jit(rb.insert, donate_argnums=0)
-        num_updates = cfg.update_every * cfg.updates_per_step
-        self._update = make_multitask_step(self.sac, cfg.sac.batch_size, num_updates)
+        self._act_deterministic = jax.jit(self.agent.act_deterministic)
         self.np_rng = np.random.default_rng(cfg.seed)
         self.stats = EpisodeStats(num_tasks)
         self.env_steps = 0  # per task
@@ -160,9 +152,30 @@ class Trainer:
         self.progress = None
         self.obs = env.reset()
 
+    def build_agent(self):
+        """The run's `Agent` (`camrl_jax.agents.make_agent`)."""
+        return make_agent(self.cfg, self.env)
+
+    def _init_storage(self, replay_capacity: int | None) -> None:
+        """The replay buffer (split over the task mesh) and the jitted insert and update."""
+        cfg, env = self.cfg, self.env
+        num_tasks, obs_dim, act_dim = env.num_tasks, env.obs_dim, env.act_dim
+        buffer = dict(discrete=env.discrete, obs_dtype=env.obs_dtype)
+        per_transition = rb.bytes_per_transition(obs_dim, act_dim, **buffer)
+        self.capacity = replay_capacity or replay_capacity_for(cfg, num_tasks, per_transition)
+        self.replay = create_sharded(
+            lambda: rb.init_replay(num_tasks, self.capacity, obs_dim, act_dim, **buffer),
+            self.mesh,
+        )
+        self.replay_bytes = self.capacity * num_tasks * per_transition
+        self._insert = jax.jit(rb.insert, donate_argnums=0)
+        num_updates = cfg.update_every * cfg.updates_per_step
+        update = self.agent.make_update(cfg.sac.batch_size, num_updates)
+        self._update = jax.jit(update, donate_argnums=0)
+
     def _act_impl(self, state, obs, step):
         keys = jax.random.split(jax.random.fold_in(self.act_key, step), obs.shape[0])
-        return jax.vmap(self.sac.act)(state.actor_params, obs, keys, state.action_mask)
+        return self.agent.act(state, obs, keys)
 
     # --- acting -------------------------------------------------------------------------------
     def collect(self, num_steps: int, random: bool = False) -> rb.Transition:
@@ -226,7 +239,7 @@ class Trainer:
                 )
 
     def train_epoch(self, epoch: int = 0) -> dict:
-        """One epoch of this algorithm: parallel mode for `ALGO=sac`."""
+        """One epoch of this algorithm: parallel mode (every algorithm but CAMRL)."""
         return self.parallel_epoch()
 
     def parallel_epoch(self) -> dict:
@@ -246,8 +259,8 @@ class Trainer:
 
     def evaluate(self) -> tuple[np.ndarray, np.ndarray]:
         """Deterministic-policy evaluation; the training episodes restart afterwards."""
-        params, mask = self.state.actor_params, self.state.action_mask
-        policy = lambda obs: self._act_deterministic(params, obs, mask)
+        state = self.state
+        policy = lambda obs: self._act_deterministic(state, obs)
         with self.env.evaluation():
             result = evaluate(self.env, policy, self.cfg.eval_episodes)
         self.obs = self.env.reset()
@@ -353,7 +366,7 @@ class Trainer:
 
     def load_checkpoint(self, arrays: dict, host: dict) -> None:
         """Put the restored `arrays` and `host` state into this trainer and its environments."""
-        self.state, self.replay = arrays["agents"], arrays["replay"]
+        self.state, self.replay = arrays["agents"], arrays.get("replay")
         self.obs = np.array(arrays["obs"])  # a writable host copy
         for name in ("epoch", "env_steps", "update_calls", "act_calls", "wall_time"):
             setattr(self, name, host[name])
@@ -401,24 +414,15 @@ def _progress(cfg: TrainConfig, num_tasks: int, done_epochs: int = 0):
     )
 
 
-def make_agent(cfg: TrainConfig, env: TaskEnv, regulariser=None):
-    """The SAC functions for `env`'s spaces: discrete SAC for discrete suites, the conv torso
-    for image observations (SPEC section 1)."""
-    return make_sac(
-        cfg.sac,
-        env.obs_dim,
-        env.act_dim,
-        regulariser,
-        discrete=env.discrete,
-        image_shape=env.image_shape,
-        prestrided=env.image_prestrided,
-    )
-
-
 def make_trainer(cfg: TrainConfig, env: TaskEnv | None = None, **kwargs) -> Trainer:
-    """The trainer of `cfg.algo`: `sac` = parallel mode only, `camrl` = mode-switched CAMRL;
-    pure-JAX suites (Brax) train on device unless `cfg.on_device` is off. `kwargs` go to the
-    trainer (`replay_capacity`)."""
+    """The trainer of `cfg.algo`: `camrl` = mode-switched CAMRL, `ac` = the on-policy loop,
+    every other algorithm = parallel mode only; pure-JAX suites (Brax) train on device unless
+    `cfg.on_device` is off (`ac` steps them from Python). `kwargs` go to the trainer
+    (`replay_capacity`)."""
+    if cfg.algo == "ac":
+        from camrl_jax.on_policy import OnPolicyTrainer
+
+        return OnPolicyTrainer(cfg, env, **kwargs)
     pure_jax = hasattr(env, "device_env") if env is not None else _suite(cfg) == "brax"
     if cfg.on_device and pure_jax:
         from camrl_jax.device_train import OnDeviceCAMRLTrainer, OnDeviceTrainer

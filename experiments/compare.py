@@ -3,9 +3,12 @@ budget, one table.
 
     python experiments/compare.py --tasks mt10 --algos camrl,sac --seeds 3 --epochs 20
     python experiments/compare.py --tasks mt10 --algos "" --presets default,amrl,c0 --seeds 3
+    python experiments/compare.py --tasks mt10 --algos camrl --distral-grid --seeds 3
 
 Each run goes to `<out>/<algo>/seed<s>/` (a full run directory; seeds 0..n-1), each preset's
-CAMRL runs to `<out>/camrl-<preset>/seed<s>/`; finished runs are reused. The side-by-side table
+CAMRL runs to `<out>/camrl-<preset>/seed<s>/`; with `--distral-grid` the paper's nine Distral
+settings `(1/beta, epsilon)` run as columns `distral-ib<1/beta>-lr<epsilon>` (the paper reports
+the best one). Finished runs are reused. The side-by-side table
 of the final deterministic evaluation (per-task mean return with the standard error over seeds
 in brackets, the best in bold, the mean over tasks; then for Meta-World and MiniGrid the success
 rate with its mean over tasks and IQM over seeds) is written to `<out>/compare.{md,csv,tex}`,
@@ -48,20 +51,51 @@ def _names(text: str) -> list[str]:
     return list(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
 
 
+def distral_column(inv_beta: float, lr: float) -> str:
+    """The column (and directory) name of one Distral grid setting."""
+    return f"distral-ib{inv_beta:g}-lr{lr:g}"
+
+
+def distral_args(distral) -> list[str]:
+    """`run.py` options of a Distral setting."""
+    return ["--distral-inv-beta", repr(distral.inv_beta), "--distral-lr", repr(distral.lr)]
+
+
+def algorithm_columns(args) -> list[str]:
+    """The columns of the algorithm table: `--algos`, then the Distral grid's."""
+    from camrl_jax.config import DISTRAL_GRID
+
+    grid = [distral_column(b, e) for b, e in DISTRAL_GRID] if args.distral_grid else []
+    return _names(args.algos) + grid
+
+
 def _configs(args, out: Path) -> dict:
     """`{(column dir, seed): (TrainConfig, preset name)}` of every run; raises ConfigError."""
-    from camrl_jax.config import ConfigError, TrainConfig, preset, validate
+    from camrl_jax.config import (
+        DISTRAL_GRID,
+        ConfigError,
+        DistralConfig,
+        TrainConfig,
+        preset,
+        validate,
+    )
     from camrl_jax.envs import TASK_SETS
 
     algos, presets = _names(args.algos), _names(args.presets)
-    if not algos and not presets:
+    if not algos and not presets and not args.distral_grid:
         raise ConfigError("nothing to run: --algos and --presets are both empty")
     if args.seeds < 1:
         raise ConfigError(f"invalid seeds={args.seeds}; it must be at least 1")
     prior = {"prior": args.prior} if args.prior else {}
-    base = {k: v for k, v in (("epochs", args.epochs), ("envs", args.envs)) if v}
-    runs = [(algo, algo, args.preset) for algo in algos]
-    runs += [(f"{ABLATION_PREFIX}{name}", "camrl", name) for name in presets]
+    fields = (("epochs", args.epochs), ("envs", args.envs), ("curriculum", args.curriculum))
+    base = {k: v for k, v in fields if v}
+    runs = [(algo, algo, args.preset, DistralConfig()) for algo in algos]
+    runs += [(f"{ABLATION_PREFIX}{name}", "camrl", name, DistralConfig()) for name in presets]
+    if args.distral_grid:
+        runs += [
+            (distral_column(b, e), "distral", args.preset, DistralConfig(inv_beta=b, lr=e))
+            for b, e in DISTRAL_GRID
+        ]
     camrl = {name: preset(name, **prior) for name in dict.fromkeys([args.preset, *presets])}
     return {
         (column, seed): (
@@ -72,13 +106,14 @@ def _configs(args, out: Path) -> dict:
                     seed=seed,
                     out=str(out / column / f"seed{seed}"),
                     camrl=camrl[name],
+                    distral=distral,
                     **base,
                 ),
                 tuple(TASK_SETS),
             ),
             name,
         )
-        for column, algo, name in runs
+        for column, algo, name, distral in runs
         for seed in range(args.seeds)
     }
 
@@ -96,6 +131,12 @@ def main(argv=None) -> int:
     p.add_argument("--seeds", type=int, default=1, help="seeds 0..n-1 per algorithm / preset")
     p.add_argument("--epochs", type=int)
     p.add_argument("--envs")
+    p.add_argument("--curriculum", help="MiniGrid: mrcl (default) or none, for every algorithm")
+    p.add_argument(
+        "--distral-grid",
+        action="store_true",
+        help="also run Distral at the paper's nine (1/beta, epsilon) settings",
+    )
     p.add_argument("--preset", default="default", help="the CAMRL preset of --algos camrl")
     p.add_argument("--prior", default="")
     p.add_argument("--out", help="default runs/compare-<tasks>-<time>")
@@ -131,6 +172,8 @@ def main(argv=None) -> int:
             *(["--prior", args.prior] if args.prior else []),
             *(["--epochs", str(args.epochs)] if args.epochs else []),
             *(["--envs", args.envs] if args.envs else []),
+            *(["--curriculum", args.curriculum] if args.curriculum else []),
+            *(distral_args(cfg.distral) if cfg.algo == "distral" else []),
         ]
         code = subprocess.run(cmd).returncode
         if code:
@@ -144,7 +187,8 @@ def main(argv=None) -> int:
     cfg0 = next(iter(configs.values()))[0]
     budget = budget_text(args.tasks, cfg0.epochs, cfg0.steps_per_epoch, args.seeds)
     suite = TASK_SETS[args.tasks.lower()].suite
-    algos = {c: (r.returns, r.success) for c, r in runs.items() if c in _names(args.algos)}
+    columns = algorithm_columns(args)
+    algos = {c: (r.returns, r.success) for c, r in runs.items() if c in columns}
     presets = {
         c[len(ABLATION_PREFIX) :]: (r.returns, r.success) for c, r in runs.items() if c not in algos
     }

@@ -27,7 +27,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         default="mt10",
         help="task set: mt10, mt50, mt3, mt1, minigrid9, cheetah-vel, ant-dir, atari10",
     )
-    p.add_argument("--algo", default="camrl", help="algorithm: camrl (default), sac")
+    p.add_argument(
+        "--algo",
+        default="camrl",
+        help="algorithm: camrl (default), sac, ac, mtsac, mhsac, pcgrad, distral, softmodule, "
+        "yolor",
+    )
     p.add_argument("--preset", default="default", help="CAMRL ablation preset (see README)")
     p.add_argument("--prior", default="", help="prior difficulty ranking for term5: mt10")
     p.add_argument("--epochs", type=int, help="epochs of steps_per_epoch env steps per task")
@@ -60,6 +65,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
     p.add_argument("--replay-capacity", type=int, help="transitions per task (0 = auto)")
     p.add_argument("--batch-size", type=int, help="transitions per task per update")
+    p.add_argument("--distral-inv-beta", type=float, help="Distral's entropy cost 1/beta")
+    p.add_argument("--distral-lr", type=float, help="Distral's learning rate epsilon")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
     p.add_argument(
@@ -71,7 +78,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def config_from_args(args: argparse.Namespace):
-    from camrl_jax.config import SACConfig, TrainConfig, preset
+    from camrl_jax.config import DistralConfig, SACConfig, TrainConfig, preset
 
     fields = (
         "tasks",
@@ -95,12 +102,18 @@ def config_from_args(args: argparse.Namespace):
         changes["epochs"] = PAPER_PROTOCOL["epochs"]
     sac = SACConfig() if args.batch_size is None else SACConfig(batch_size=args.batch_size)
     camrl = preset(args.preset, **({"prior": args.prior} if args.prior else {}))
+    distral = {
+        k: v
+        for k, v in (("inv_beta", args.distral_inv_beta), ("lr", args.distral_lr))
+        if v is not None
+    }
     return TrainConfig(
         **changes,
         progress=not args.no_progress,
         on_device=not args.host_loop,
         sac=sac,
         camrl=camrl,
+        distral=DistralConfig(**distral),
     )
 
 

@@ -16,6 +16,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax import replay as rb
+from camrl_jax.agents import env_sac
 from camrl_jax.camrl.curriculum import (
     init_camrl_state,
     make_position_step,
@@ -27,7 +28,7 @@ from camrl_jax.camrl.prior import load_prior
 from camrl_jax.checkpoint import rng_state, set_rng_state
 from camrl_jax.config import TrainConfig
 from camrl_jax.envs import TaskEnv
-from camrl_jax.train import Trainer, make_agent
+from camrl_jax.train import Trainer
 
 
 class CAMRLTrainer(Trainer):
@@ -50,7 +51,8 @@ class CAMRLTrainer(Trainer):
         self.prior = jnp.asarray(
             load_prior(c.prior, self.task_names) if c.prior else np.zeros(num_tasks, np.float32)
         )
-        sac_reg = self._task_sac = make_agent(cfg, self.env, make_regulariser(c))
+        self.sac = env_sac(cfg, self.env)  # the single-task functions of `self.agent`
+        sac_reg = self._task_sac = env_sac(cfg, self.env, make_regulariser(c))
         num_updates = cfg.update_every * cfg.updates_per_step
         self._position = make_position_step(c, has_prior=bool(c.prior))
         self._task_step = make_task_step(sac_reg, cfg.sac.batch_size, num_updates)
