@@ -61,7 +61,7 @@ figures: setup
 	$(PY) experiments/figures.py $(RUN)
 
 bench: setup
-	$(PY) experiments/bench.py update --tasks 10 --batch 128
+	$(PY) experiments/bench.py update --tasks 10 --batch 128 --algo all
 	$(PY) experiments/bench.py update --tasks 50 --batch 128
 	$(PY) experiments/bench.py train --tasks $(TASKS)
 

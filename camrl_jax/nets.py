@@ -248,3 +248,19 @@ def sample_tanh_gaussian(
     log_prob = jnp.sum(-0.5 * eps**2 - log_std - LOG_SQRT_2PI, axis=-1)
     log_det = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
     return jnp.tanh(pre_tanh), log_prob - jnp.sum(log_det, axis=-1)
+
+
+def tanh_gaussian_log_prob(
+    mean: jax.Array, log_std: jax.Array, action: jax.Array, bound: float = 1.0 - 1e-6
+) -> jax.Array:
+    """Log-density of a given squashed action under `tanh(N(mean, exp(log_std)^2))`.
+
+    Shapes: `mean, log_std, action [..., A] -> log_prob [...]`. The pre-tanh value is
+    `atanh(clip(action, -bound, bound))`, so actions on the bounds (float32 `tanh` saturates
+    to exactly 1) stay finite; the change of variables as in `sample_tanh_gaussian`.
+    """
+    pre_tanh = jnp.arctanh(jnp.clip(action, -bound, bound))
+    z = (pre_tanh - mean) * jnp.exp(-log_std)
+    log_prob = jnp.sum(-0.5 * z**2 - log_std - LOG_SQRT_2PI, axis=-1)
+    log_det = 2.0 * (jnp.log(2.0) - pre_tanh - jax.nn.softplus(-2.0 * pre_tanh))
+    return log_prob - jnp.sum(log_det, axis=-1)

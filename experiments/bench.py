@@ -1,13 +1,17 @@
 """Throughput benchmarks; each prints one JSON line. Ratios are what matter on noisy machines.
 
     python experiments/bench.py update --tasks 10 --batch 128 [--torch-peer ~/torch-peer/bin/python]
+    python experiments/bench.py update --tasks 10 --algo all
     python experiments/bench.py train --tasks mt10 --seconds 30
     python experiments/bench.py camrl --tasks 50
     python experiments/bench.py brax --tasks cheetah-vel
 
-`update`: task-updates/s of the jitted T-task SAC update (one update of T tasks = T
-task-updates). With `--torch-peer PYTHON` it also runs `../shared/bench/torch_peer_sac.py`
-with that interpreter right after, in the same run, and reports the ratio.
+`update`: task-updates/s of the jitted T-task update (one update of T tasks = T task-updates)
+of `--algo` (default `sac`; a comma-separated list or `all` measures every algorithm one after
+another in the same run, with ratios to `sac`; CAMRL's parallel-mode update is `sac`'s, its
+curriculum bookkeeping is `camrl`). With `--torch-peer PYTHON` it also runs
+`../shared/bench/torch_peer_sac.py` with that interpreter right after, in the same run, and
+reports the ratio.
 
 `camrl`: one curriculum position's bookkeeping (selection + Frank-Wolfe) against the K
 single-task updates that follow it.
@@ -51,19 +55,16 @@ def _peak_memory_mb() -> dict:
     return {"peak_rss_mb": round(own, 1), "peak_rss_largest_child_mb": round(children, 1)}
 
 
-def bench_update(args) -> dict:
+UPDATE_ALGOS = ("sac", "ac", "mtsac", "mhsac", "pcgrad", "distral", "softmodule", "yolor")
+
+
+def _random_replay(t: int, capacity: int, obs_dim: int, act_dim: int):
+    """A full replay buffer of random continuous transitions, `[T, capacity, ...]`."""
     import jax
     import jax.numpy as jnp
 
     from camrl_jax import replay as rb
-    from camrl_jax.config import SACConfig
-    from camrl_jax.sac import make_multitask_step, make_sac
-    from camrl_jax.sharding import shard_tasks, task_mesh
 
-    t, obs_dim, act_dim, capacity = args.tasks, args.obs_dim, args.act_dim, 10_000
-    sac = make_sac(SACConfig(batch_size=args.batch), obs_dim, act_dim)
-    mesh = task_mesh(t, args.devices)
-    state = shard_tasks(sac.init_stacked(jax.random.key(0), t), mesh)
     keys = jax.random.split(jax.random.key(1), 3)
     data = rb.Transition(
         obs=jax.random.normal(keys[0], (t, capacity, obs_dim)),
@@ -72,26 +73,85 @@ def bench_update(args) -> dict:
         next_obs=jax.random.normal(keys[0], (t, capacity, obs_dim)) * 0.5,
         terminal=jnp.zeros((t, capacity)),
     )
-    replay = rb.ReplayState(data, jnp.zeros(t, jnp.int32), jnp.full(t, capacity, jnp.int32))
-    replay = shard_tasks(replay, mesh)
-    step = make_multitask_step(sac, args.batch, args.updates)
-    box = {"state": state, "i": 0}
+    return rb.ReplayState(data, jnp.zeros(t, jnp.int32), jnp.full(t, capacity, jnp.int32))
+
+
+def _update_runner(algo: str, args, mesh):
+    """`(run, updates_per_call)`: `run()` does one jitted update call of `algo` on random data
+    (T tasks, Meta-World-sized spaces) and blocks; AC updates on random rollouts of its
+    `n_steps`, one update per call as in its trainer."""
+    import types
+
+    import jax
+
+    from camrl_jax.agents import make_agent
+    from camrl_jax.config import SACConfig, TrainConfig
+    from camrl_jax.sharding import shard_tasks
+
+    t, obs_dim, act_dim = args.tasks, args.obs_dim, args.act_dim
+    cfg = TrainConfig(algo=algo, sac=SACConfig(batch_size=args.batch))
+    spec = types.SimpleNamespace(
+        num_tasks=t, obs_dim=obs_dim, act_dim=act_dim, discrete=False, image_shape=None,
+        image_prestrided=False,
+    )  # fmt: skip
+    box = {"i": 0}
+    if algo == "ac":
+        from camrl_jax.baselines.ac import Rollout, make_ac
+
+        ac = make_ac(cfg.ac, cfg.sac, obs_dim, act_dim)
+        box["state"] = ac.shard(ac.init(jax.random.key(0), t), mesh)
+        n, keys = cfg.ac.n_steps, jax.random.split(jax.random.key(2), 4)
+        rollout = Rollout(
+            jax.random.normal(keys[0], (t, n, obs_dim)),
+            jax.random.normal(keys[1], (t, n, act_dim)),
+            jax.random.normal(keys[2], (t, n)),
+            jax.random.normal(keys[3], (t, n, obs_dim)),
+            jax.numpy.zeros((t, n)),
+            jax.numpy.zeros((t, n)),
+        )
+        rollout = shard_tasks(rollout, mesh)
+        step, data, per_call = jax.jit(ac.update, donate_argnums=0), rollout, 1
+    else:
+        agent = make_agent(cfg, spec)
+        box["state"] = agent.shard(agent.init(jax.random.key(0), t, None), mesh)
+        data = shard_tasks(_random_replay(t, 10_000, obs_dim, act_dim), mesh)
+        step = jax.jit(agent.make_update(args.batch, args.updates), donate_argnums=0)
+        per_call = args.updates
 
     def run():
-        box["state"], _ = step(box["state"], replay, jax.random.key(box["i"]))
+        box["state"], _ = step(box["state"], data, jax.random.key(box["i"]))
         box["i"] += 1
         jax.block_until_ready(box["state"])
 
-    calls, elapsed = _timed(run, args.seconds)
+    return run, per_call
+
+
+def bench_update(args) -> dict:
+    """Task-updates/s of each algorithm in `--algo` (comma-separated, or `all`), measured one
+    after another in this run, with each one's ratio to `sac` when `sac` is among them."""
+    from camrl_jax.sharding import task_mesh
+
+    algos = UPDATE_ALGOS if args.algo == "all" else tuple(args.algo.split(","))
+    unknown = [a for a in algos if a not in UPDATE_ALGOS]
+    if unknown:
+        raise SystemExit(f"error: unknown --algo {unknown}; valid: {', '.join(UPDATE_ALGOS)}, all")
+    t = args.tasks
+    mesh = task_mesh(t, args.devices)
+    rates = {}
+    for algo in algos:
+        run, per_call = _update_runner(algo, args, mesh)
+        calls, elapsed = _timed(run, args.seconds)
+        rates[algo] = round(calls * per_call * t / elapsed, 1)
     out = {
         "bench": "update",
         "tasks": t,
         "batch": args.batch,
         "updates_per_call": args.updates,
         "devices": mesh.devices.size,
-        "seconds": round(elapsed, 2),
-        "task_updates_per_s": round(calls * args.updates * t / elapsed, 1),
+        "task_updates_per_s": rates[algos[0]] if len(algos) == 1 else rates,
     }
+    if "sac" in rates and len(algos) > 1:
+        out["ratio_to_sac"] = {a: round(r / rates["sac"], 3) for a, r in rates.items()}
     if args.torch_peer:
         cmd = [
             args.torch_peer,
@@ -105,9 +165,8 @@ def bench_update(args) -> dict:
         ]
         peer = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
         out["torch_peer_task_updates_per_s"] = peer["task_updates_per_s"]
-        out["speedup_vs_torch_peer"] = round(
-            out["task_updates_per_s"] / peer["task_updates_per_s"], 2
-        )
+        if "sac" in rates:
+            out["speedup_vs_torch_peer"] = round(rates["sac"] / peer["task_updates_per_s"], 2)
     return out
 
 
@@ -297,7 +356,10 @@ def bench_brax(args) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="bench", required=True)
-    u = sub.add_parser("update", help="task-updates/s of the vmapped SAC update")
+    u = sub.add_parser("update", help="task-updates/s of the vmapped multi-task update")
+    u.add_argument(
+        "--algo", default="sac", help=f"{', '.join(UPDATE_ALGOS)} (comma-separated) or all"
+    )
     u.add_argument("--tasks", type=int, default=10)
     u.add_argument("--batch", type=int, default=128)
     u.add_argument("--obs-dim", type=int, default=39)
