@@ -16,7 +16,6 @@ from camrl_jax.baselines.ac import Rollout, ValueNetwork, make_ac, n_step_target
 from camrl_jax.config import ACConfig, SACConfig
 from camrl_jax.nets import make_networks
 
-pytestmark = pytest.mark.pure
 T, OBS, N = 3, 5, 8
 CONT_ACT, DISC_ACT = 2, 4  # the shapes of test_sac.py / test_sac_discrete.py
 SAC_CFG = SACConfig(hidden=(16, 16), independent_init=True)
@@ -82,6 +81,7 @@ ROLLOUT_CASES = {
 }
 
 
+@pytest.mark.pure
 @pytest.mark.parametrize("case", ROLLOUT_CASES)
 def test_n_step_targets_match_a_python_loop(case):
     done, terminal, gamma = (np.asarray(x, np.float32) for x in ROLLOUT_CASES[case])
@@ -193,6 +193,7 @@ def test_gradients_stop_at_the_targets_and_at_the_advantage_in_the_policy_term()
 
 
 # --- the update --------------------------------------------------------------------------------
+@pytest.mark.pure
 @pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
 def test_update_changes_every_task_and_stays_finite(discrete):
     ac = build(discrete)

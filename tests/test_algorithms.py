@@ -18,6 +18,7 @@ from camrl_jax.config import ALGOS, ACConfig, ConfigError, validate
 from camrl_jax.train import make_trainer, train
 
 BASELINES = tuple(a for a in ALGOS if a not in ("camrl", "sac"))
+RESUMED = ("ac", "pcgrad", "distral")  # their short runs are in the resume test
 
 
 def read_metrics(run_dir):
@@ -35,7 +36,7 @@ def jitted():
         yield
 
 
-@pytest.mark.parametrize("algo", BASELINES)
+@pytest.mark.parametrize("algo", [a for a in BASELINES if a not in RESUMED])
 def test_every_baseline_trains_evaluates_and_logs_per_task_metrics(tmp_path, algo):
     run_dir = train(tiny(algo, out=str(tmp_path / algo)), env=FakeTaskEnv())
     (record,) = read_metrics(run_dir)
@@ -47,10 +48,13 @@ def test_every_baseline_trains_evaluates_and_logs_per_task_metrics(tmp_path, alg
     assert config["config"]["algo"] == algo
 
 
-@pytest.mark.parametrize("algo", ["ac", "pcgrad", "distral"])
+@pytest.mark.parametrize("algo", RESUMED)
 def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
     """Two epochs in one go against one epoch, a new process-like trainer, one more epoch."""
     full = train(tiny(algo, epochs=2, out=str(tmp_path / "full")), env=FakeTaskEnv())
+    for record in read_metrics(full):
+        for key in ("critic_loss", "actor_loss", "train_return", "eval_return"):
+            assert len(record[key]) == 3 and np.isfinite(record[key]).all(), key
     cut = tmp_path / "cut"
     train(tiny(algo, epochs=1, out=str(cut)), env=FakeTaskEnv())
     train(tiny(algo, epochs=2, out=str(cut)), env=FakeTaskEnv())

@@ -29,7 +29,6 @@ from camrl_jax.config import DistralConfig
 from camrl_jax.nets import make_networks, sample_tanh_gaussian, tanh_gaussian_log_prob
 from camrl_jax.sharding import task_mesh
 
-pytestmark = pytest.mark.pure
 T, OBS, B = 3, 5, 8
 # Networks: TINY_SAC, one common initialisation of all tasks (an independent one costs many
 # eager random ops under JAX_DISABLE_JIT); the vmap test makes the tasks' parameters distinct.
@@ -119,6 +118,7 @@ def pure_discrete_losses(logits, logits_0, q_next, q_now, q_taken, reward, termi
     }
 
 
+@pytest.mark.pure
 def test_discrete_losses_on_a_hand_computed_example():
     """2 states, 3 actions of which the last is masked out (its huge logit must not count)."""
     mask = np.array([True, True, False])
@@ -267,6 +267,7 @@ def test_vmapped_task_update_equals_loop_and_pi0_learns_from_distillation_only()
     chex.assert_trees_all_close(new.distilled.params, adam_step, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.pure
 @pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
 def test_one_update_trains_every_parameter_group_and_stays_finite(discrete):
     """One step changes every leaf of every task's actor, critic and target critic and of pi_0,

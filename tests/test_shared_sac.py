@@ -19,7 +19,6 @@ from camrl_jax.config import SACConfig
 from camrl_jax.nets import sample_tanh_gaussian
 from camrl_jax.sharding import replicate
 
-pytestmark = pytest.mark.pure
 LAST = f"Dense_{len(TINY_SAC.hidden)}"  # the output layer of the task-conditioned MLP
 T, OBS, ACT, NUM_ACTIONS, B = 3, 5, 2, 4, 8
 # Discrete: each task has its own valid actions (task 1 only 1 and 2).
@@ -86,6 +85,7 @@ def task_slice(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
+@pytest.mark.pure
 def test_heads_select_the_tasks_output_layer():
     nets = networks(heads=True)
     obs = jax.random.normal(jax.random.key(0), (6, OBS))
@@ -202,8 +202,9 @@ def filled_replay(discrete, num_tasks=T):
     return rb.insert(replay, random_batch(jax.random.key(1), discrete, num_tasks))
 
 
-@pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
-@pytest.mark.parametrize("variant", ["mtsac", "mhsac", "pcgrad"])
+# The continuous mtsac and pcgrad updates also run in tests/test_algorithms.py's trainer runs.
+@pytest.mark.pure
+@pytest.mark.parametrize("variant, discrete", [("mtsac", True), ("mhsac", False), ("pcgrad", True)])
 def test_one_update_changes_the_parameters_and_keeps_them_finite(variant, discrete):
     agent = build(variant, discrete)
     assert agent.shard is replicate

@@ -11,7 +11,6 @@ from conftest import task as twin_slice
 
 from camrl_jax.baselines.softmodule import make_softmodule_networks, routing_weights
 
-pytestmark = pytest.mark.pure
 T, OBS, ACT, N = 3, 5, 2, 8
 HIDDEN = (16, 16, 8)  # state embedding 16-16, modules of width 8
 
@@ -101,6 +100,7 @@ def test_forward_and_routing_equal_the_published_structure_by_hand(num_layers, n
     assert not np.allclose(q[0], q[1], atol=1e-4)  # two independent parameter sets
 
 
+@pytest.mark.pure
 def test_routing_weights_are_row_stochastic_and_depend_on_the_task():
     L, M = 3, 3
     nets = make_softmodule_networks(ACT, T, HIDDEN, num_layers=L, num_modules=M)

@@ -11,7 +11,6 @@ from conftest import task as twin_slice
 
 from camrl_jax.baselines.yolor import make_yolor_networks
 
-pytestmark = pytest.mark.pure
 T, OBS, ACT, N = 3, 5, 2, 8
 HIDDEN = (16, 16)
 
@@ -107,6 +106,7 @@ def test_init_every_task_is_the_plain_shared_mlp(initialised):
     assert not np.allclose(q[0], q[1], atol=1e-4)  # two independently initialised critics
 
 
+@pytest.mark.pure
 def test_implicit_vectors_follow_the_hand_formula(initialised):
     nets, actor, critic = initialised
     obs, action, task = inputs()
