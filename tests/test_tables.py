@@ -229,3 +229,27 @@ def test_compare_bad_input_is_one_line_with_exit_code_2(argv, expected, tmp_path
     for word in expected:
         assert word in err
     assert not (tmp_path / "c").exists()
+
+
+def test_compare_distral_grid_runs_the_papers_nine_settings(tmp_path, monkeypatch, capsys):
+    commands = []
+
+    def record_run(cmd, **kwargs):
+        commands.append(cmd)
+        out = Path(cmd[cmd.index("--out") + 1])
+        write_run(out, [([1.0] * 9, [0.0] * 9)], tasks="minigrid9")
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(compare.subprocess, "run", record_run)
+    argv = ["--tasks", "minigrid9", "--algos", "ac", "--distral-grid", "--curriculum", "mrcl"]
+    assert compare.main([*argv, "--epochs", "2", "--out", str(tmp_path / "c")]) == 0
+    assert len(commands) == 1 + 9
+    assert all(cmd[cmd.index("--curriculum") + 1] == "mrcl" for cmd in commands)
+    grid = {
+        (float(c[c.index("--distral-inv-beta") + 1]), float(c[c.index("--distral-lr") + 1]))
+        for c in commands[1:]
+    }
+    assert grid == {(b, e) for b in (3e-4, 1e-3, 3e-3) for e in (2e-4, 4e-4, 8e-4)}
+    header = (tmp_path / "c" / "compare.md").read_text().splitlines()
+    assert any(line.startswith("| task | ac | distral-ib0.0003-lr0.0002 |") for line in header)
+    assert (tmp_path / "c" / "distral-ib0.003-lr0.0008" / "seed0" / "metrics.jsonl").exists()
