@@ -16,7 +16,7 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax import replay as rb
-from camrl_jax.agents import env_sac
+from camrl_jax.agents import Agent, env_sac, sac_agent
 from camrl_jax.camrl.curriculum import (
     init_camrl_state,
     make_position_step,
@@ -42,6 +42,11 @@ class CAMRLTrainer(Trainer):
             self.env.close()  # no orphaned environment workers
             raise
 
+    def build_agent(self) -> Agent:
+        """Stacked SAC; `self.sac` keeps its single-task functions for the curriculum."""
+        self.sac = env_sac(self.cfg, self.env)
+        return sac_agent(self.sac)
+
     def _init_camrl(self, cfg: TrainConfig) -> None:
         c, num_tasks = cfg.camrl, self.env.num_tasks
         # Replicated on the task mesh, so that jitted outputs and inputs keep one sharding and
@@ -51,7 +56,6 @@ class CAMRLTrainer(Trainer):
         self.prior = jnp.asarray(
             load_prior(c.prior, self.task_names) if c.prior else np.zeros(num_tasks, np.float32)
         )
-        self.sac = env_sac(cfg, self.env)  # the single-task functions of `self.agent`
         sac_reg = self._task_sac = env_sac(cfg, self.env, make_regulariser(c))
         num_updates = cfg.update_every * cfg.updates_per_step
         self._position = make_position_step(c, has_prior=bool(c.prior))
