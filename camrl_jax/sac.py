@@ -122,14 +122,7 @@ def make_sac(
         """`[T, ...]` state: one common initialisation broadcast to all tasks (SPEC section 1),
         or independent ones if `cfg.independent_init`. `action_mask` `[T, A]` bool (discrete:
         each task's valid actions; default all valid)."""
-        if cfg.independent_init:
-            state = jax.vmap(init)(jax.random.split(key, num_tasks))
-        else:
-            one = init(key)
-            state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_tasks, *x.shape)).copy(), one)
-        if action_mask is not None:
-            state = state.replace(action_mask=jnp.asarray(action_mask, bool))
-        return state
+        return stack_task_states(init, key, num_tasks, cfg.independent_init, action_mask)
 
     # --- policy-specific parts -------------------------------------------------------------
     def policy_sample(actor_params, obs, key, mask):
@@ -262,6 +255,20 @@ def make_sac(
         return jnp.tanh(nets.actor.apply(actor_params, obs)[0])
 
     return SAC(init, init_stacked, update, act, act_deterministic, discrete)
+
+
+def stack_task_states(init_one, key, num_tasks: int, independent: bool, action_mask=None):
+    """`[T, ...]` stack of one task's state `init_one(key)`: one common initialisation broadcast
+    to all tasks (SPEC section 1), or independent ones (`independent`); `action_mask` `[T, A]`
+    replaces the state's `action_mask` field (each task's valid actions)."""
+    if independent:
+        state = jax.vmap(init_one)(jax.random.split(key, num_tasks))
+    else:
+        one = init_one(key)
+        state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_tasks, *x.shape)).copy(), one)
+    if action_mask is not None:
+        state = state.replace(action_mask=jnp.asarray(action_mask, bool))
+    return state
 
 
 def make_multitask_step(sac: SAC, batch_size: int, num_updates: int) -> Callable:

@@ -34,6 +34,7 @@ from flax import struct
 
 from camrl_jax.config import ACConfig, SACConfig
 from camrl_jax.nets import LOG_SQRT_2PI, MLP, encode, make_networks, masked_log_softmax
+from camrl_jax.sac import stack_task_states
 from camrl_jax.sharding import shard_tasks
 
 Params = Any
@@ -177,14 +178,7 @@ def make_ac(
         )
 
     def init(key: jax.Array, num_tasks: int, action_mask=None) -> ACState:
-        if sac_cfg.independent_init:
-            state = jax.vmap(init_task)(jax.random.split(key, num_tasks))
-        else:
-            one = init_task(key)
-            state = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_tasks, *x.shape)).copy(), one)
-        if action_mask is not None:
-            state = state.replace(action_mask=jnp.asarray(action_mask, bool))
-        return state
+        return stack_task_states(init_task, key, num_tasks, sac_cfg.independent_init, action_mask)
 
     def log_prob_and_entropy(actor_params, obs, action, mask):
         """`log pi(a|s)` and `H(pi(.|s))`, both `[n]`: the raw diagonal Gaussian's (continuous)

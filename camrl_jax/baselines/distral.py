@@ -43,6 +43,7 @@ from camrl_jax.nets import (
     sample_tanh_gaussian,
     tanh_gaussian_log_prob,
 )
+from camrl_jax.sac import stack_task_states
 from camrl_jax.sharding import replicate, shard_tasks
 
 Params = Any
@@ -191,13 +192,9 @@ def make_distral_functions(
         """Per-task learners as `camrl_jax.sac`'s `init_stacked` (one common initialisation,
         or independent ones if `independent_init`); pi_0 from its own key."""
         k_tasks, k_pi0 = jax.random.split(key)
-        if sac_cfg.independent_init:
-            tasks = jax.vmap(init_task)(jax.random.split(k_tasks, num_tasks))
-        else:
-            one = init_task(k_tasks)
-            tasks = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_tasks, *x.shape)).copy(), one)
-        if action_mask is not None:
-            tasks = tasks.replace(action_mask=jnp.asarray(action_mask, bool))
+        tasks = stack_task_states(
+            init_task, k_tasks, num_tasks, sac_cfg.independent_init, action_mask
+        )
         pi0_params = nets.actor.init(k_pi0, jnp.zeros((1, obs_dim), obs_dtype))
         return DistralState(tasks, DistilledState(pi0_params, optimiser.init(pi0_params)))
 
