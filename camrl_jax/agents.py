@@ -9,7 +9,9 @@ An `Agent` is a bundle of pure functions over one state pytree that holds all T 
   `num_updates` (G) gradient steps, sampling `batch_size` transitions per task from the replay
   buffer; metrics are `{name: [T]}`, means over the G steps;
 - `shard(state, mesh) -> state`: its placement on the task mesh (stacked `[T, ...]` states are
-  split over it, shared networks are replicated).
+  split over it, shared networks are replicated);
+- `acting_view(state) -> state`: the state with only what `act` and `act_deterministic` read
+  (the other fields None): what the trainer copies to the acting device after each update.
 
 `ALGO=sac` (`sac_agent`) is T independent SAC agents, stacked and vmapped. The baselines of
 `camrl_jax.baselines` implement the same interface; `make_agent` picks one by name. `ALGO=ac`
@@ -18,6 +20,7 @@ is on-policy and has its own rollout interface (`camrl_jax.baselines.ac`).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -39,6 +42,21 @@ class Agent(NamedTuple):
     act_deterministic: Callable
     make_update: Callable
     shard: Callable = shard_tasks
+    acting_view: Callable = lambda state: state
+
+
+def keep_fields(*names: str) -> Callable:
+    """An `acting_view` for a flax-struct state: the fields `names` kept, every other one None."""
+
+    def view(state):
+        return state.replace(
+            **{f.name: None for f in dataclasses.fields(state) if f.name not in names}
+        )
+
+    return view
+
+
+POLICY_FIELDS = ("actor_params", "action_mask")  # what a SAC-style policy acts with
 
 
 def sac_agent(sac: SAC) -> Agent:
@@ -54,7 +72,10 @@ def sac_agent(sac: SAC) -> Agent:
     def make_update(batch_size: int, num_updates: int):
         return make_multitask_update(sac, batch_size, num_updates)
 
-    return Agent(sac.init_stacked, act, act_deterministic, make_update, shard_tasks)
+    return Agent(
+        sac.init_stacked, act, act_deterministic, make_update, shard_tasks,
+        keep_fields(*POLICY_FIELDS),
+    )  # fmt: skip
 
 
 def env_sac(cfg: TrainConfig, env: TaskEnv, regulariser=None) -> SAC:
@@ -75,9 +96,12 @@ def env_sac(cfg: TrainConfig, env: TaskEnv, regulariser=None) -> SAC:
 SHARED_NETWORK_ALGOS = ("mtsac", "mhsac", "pcgrad", "softmodule", "yolor")
 
 
-def make_agent(cfg: TrainConfig, env: TaskEnv) -> Agent:
-    """The replay-based `Agent` of `cfg.algo` for `env`'s spaces (`camrl` and `sac`: stacked SAC;
-    the baselines: `camrl_jax.baselines`). `ac` is on-policy: see `camrl_jax.on_policy`."""
+def make_agent(cfg: TrainConfig, env: TaskEnv, num_tasks: int | None = None) -> Agent:
+    """The replay-based `Agent` of `cfg.algo` for `env`'s spaces and `num_tasks` tasks (default
+    `env.num_tasks`; a process of a multi-process run holds only some of them). `camrl` and
+    `sac`: stacked SAC; the baselines: `camrl_jax.baselines`. `ac` is on-policy: see
+    `camrl_jax.on_policy`."""
+    num_tasks = num_tasks or env.num_tasks
     spaces = dict(discrete=env.discrete, image_shape=env.image_shape)
     if cfg.algo in ("camrl", "sac"):
         return sac_agent(env_sac(cfg, env))
@@ -91,14 +115,14 @@ def make_agent(cfg: TrainConfig, env: TaskEnv) -> Agent:
     if cfg.algo in SHARED_NETWORK_ALGOS:
         from camrl_jax.baselines.shared_sac import make_shared_sac
 
-        networks = shared_networks(cfg, env)
+        networks = shared_networks(cfg, env, num_tasks)
         transform = None
         if cfg.algo == "pcgrad":
             from camrl_jax.baselines.pcgrad import pcgrad
 
             transform = pcgrad(cfg.seed)
         return make_shared_sac(
-            cfg.sac, env.obs_dim, env.act_dim, env.num_tasks, networks,
+            cfg.sac, env.obs_dim, env.act_dim, num_tasks, networks,
             gradient_transform=transform, **spaces,
         )  # fmt: skip
     raise ConfigError(
@@ -107,10 +131,11 @@ def make_agent(cfg: TrainConfig, env: TaskEnv) -> Agent:
     )
 
 
-def shared_networks(cfg: TrainConfig, env: TaskEnv):
+def shared_networks(cfg: TrainConfig, env: TaskEnv, num_tasks: int | None = None):
     """The shared networks of a `SHARED_NETWORK_ALGOS` algorithm: MT-SAC's one-hot MLP (`mtsac`,
     `pcgrad`), with a head per task (`mhsac`), Soft Modularization or YOLOR-SAC's."""
-    args = (env.act_dim, env.num_tasks, cfg.sac.hidden, (cfg.sac.log_std_min, cfg.sac.log_std_max))
+    num_tasks = num_tasks or env.num_tasks
+    args = (env.act_dim, num_tasks, cfg.sac.hidden, (cfg.sac.log_std_min, cfg.sac.log_std_max))
     spaces = dict(
         discrete=env.discrete, image_shape=env.image_shape, prestrided=env.image_prestrided
     )

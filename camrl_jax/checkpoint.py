@@ -33,6 +33,8 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from camrl_jax import distributed
+
 DEFAULT_IGNORE = ("epochs", "out", "progress")  # config fields a resumed run may change
 COMMIT_FILE = "commit_success.txt"  # what orbax writes last, before the rename
 TRASH = ".trash"  # old steps are renamed here, then deleted
@@ -130,7 +132,10 @@ class Checkpointer:
     def _remove_uncommitted(self) -> None:
         """Delete the temporary folders of writes that never committed (a killed run's)."""
         # orbax's own `cleanup_tmp_directories` runs in a background thread that `close` does
-        # not wait for; this is the same match, done before orbax opens the folder.
+        # not wait for; this is the same match, done before orbax opens the folder. Process 0
+        # alone cleans up in a multi-process run (each process takes part in every save).
+        if not distributed.is_main():
+            return
         if self.directory.is_dir():
             for entry in self.directory.iterdir():
                 if TMP_SUFFIX in entry.name and entry.is_dir() and not entry.is_symlink():
@@ -138,7 +143,7 @@ class Checkpointer:
 
     def _purge_trash(self) -> None:
         trash = self.directory / TRASH
-        if trash.is_dir():
+        if distributed.is_main() and trash.is_dir():
             for entry in trash.iterdir():
                 if entry.is_dir() and not entry.is_symlink():
                     shutil.rmtree(entry)

@@ -138,6 +138,8 @@ class TrainConfig:
     envs: str = "async"  # one of ENV_STRATEGIES: subprocess or in-process vector env
     curriculum: str = ""  # one of CURRICULA: MiniGrid's mastering-rate teacher (mrcl) or none
     on_device: bool = True  # Brax: run each epoch on device (False: step it from Python)
+    devices: int = 0  # task-axis devices; must divide T; 0 = the most available that divide T
+    overlap: bool = True  # act with the previous update's parameters while the next one runs
     out: str = ""  # run directory; "" = runs/<tasks>-<algo>-seed<seed>-<timestamp>
     ckpt_every: int = 0  # checkpoint every this many epochs (and after the last); 0 = ~10 min
     progress: bool = True  # show a progress bar
@@ -182,6 +184,10 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             raise ConfigError(f"invalid {name}={getattr(cfg, name)!r}; it must be an integer")
     for name in ("prefill", "replay_capacity", "eval_every", "eval_episodes", "seed", "ckpt_every"):
         _positive(name, getattr(cfg, name), allow_zero=True)
+    if not isinstance(cfg.devices, int) or cfg.devices < 0:
+        raise ConfigError(
+            f"invalid devices={cfg.devices!r}; it must be 0 (all) or a positive integer"
+        )
     s = cfg.sac
     for name in ("lr", "tau", "batch_size", "target_entropy_scale"):
         _positive(f"sac.{name}", getattr(s, name))

@@ -1,8 +1,19 @@
-"""The task axis over local devices: a 1-D mesh named `tasks` and helpers to place stacked trees.
+"""The task axis over devices: a 1-D mesh named `tasks`, the acting device, placement helpers.
+
+Every `[T, ...]`-stacked leaf (agents, optimiser states, replay) is split over the mesh, so the
+vmapped updates and the CAMRL computations compile to sharded programs; shared networks are
+replicated. `DEVICES=n` (`TrainConfig.devices`) picks how many devices the mesh spans: `n` must
+divide T (a T it does not divide is refused, naming the counts that work); the default 0 takes
+the largest number of available devices that divides T. With several processes
+(`camrl_jax.distributed`) the mesh spans every process's devices and each process holds a
+contiguous block of tasks.
 
 On a CPU-only machine XLA exposes one device; `use_all_cpu_cores` (called by the entry points
-before JAX starts) asks it for one host device per core, so each core runs its own shard of the
-task axis. At these network sizes that beats XLA's intra-op threading, which mostly idles.
+before JAX starts) asks it for one single-threaded host device per core, so each core runs its
+own shard of the task axis (at these network sizes that beats XLA's intra-op threading), plus one
+more, the acting device: policies act there while the learner devices run an update
+(`TrainConfig.overlap`). A CPU device runs one program at a time, so acting on a learner device
+would wait for the update to finish. On a GPU the acting device is the host CPU.
 """
 
 from __future__ import annotations
@@ -10,40 +21,123 @@ from __future__ import annotations
 import os
 
 import jax
+import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from camrl_jax.config import ConfigError
 
 AXIS = "tasks"
 _SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+_reserved_acting_device = False  # whether `use_all_cpu_cores` added a host device for acting
 
 
 def use_all_cpu_cores(num_devices: int | None = None) -> None:
-    """Ask for `num_devices` (default: one per usable core) single-threaded host devices.
+    """Ask for `num_devices` (default: one per usable core) single-threaded host devices for the
+    task mesh, and one more for acting.
 
     Takes effect only before JAX initialises its backend (later it changes nothing). Leaves
-    alone a device count or thread setting the user chose (`XLA_FLAGS`, `JAX_NUM_CPU_DEVICES`).
+    alone a device count or thread setting the user chose (`XLA_FLAGS`, `JAX_NUM_CPU_DEVICES`):
+    then every device is a learner device and acting shares them.
     """
+    global _reserved_acting_device
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" in flags or "JAX_NUM_CPU_DEVICES" in os.environ:
         return
     try:
-        jax.config.update("jax_num_cpu_devices", num_devices or len(os.sched_getaffinity(0)))
+        learners = num_devices or len(os.sched_getaffinity(0))
+        jax.config.update("jax_num_cpu_devices", learners + 1)
     except RuntimeError:  # JAX already started in this process (e.g. under pytest): keep it
         return
+    _reserved_acting_device = True
     if "intra_op_parallelism_threads" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {_SINGLE_THREAD}".strip()
 
 
-def task_mesh(num_tasks: int, max_devices: int | None = None) -> Mesh:
-    """A 1-D mesh over the largest number of local devices that divides `num_tasks`."""
-    devices = jax.local_devices()[: max_devices or None]
-    n = max(d for d in range(1, len(devices) + 1) if num_tasks % d == 0)
-    return Mesh(devices[:n], (AXIS,))
+def _reserved(device) -> bool:
+    """Whether `device` is a process's reserved acting device (its last CPU device)."""
+    if not _reserved_acting_device or device.platform != "cpu":
+        return False
+    own = [d for d in jax.devices() if d.process_index == device.process_index]
+    return len(own) > 1 and device == own[-1]
+
+
+def learner_devices() -> list:
+    """Every process's devices that may hold tasks (all but the reserved acting devices)."""
+    return [d for d in jax.devices() if not _reserved(d)]
+
+
+def acting_device():
+    """Where this process's policies act while an update runs: the reserved host device, the
+    host CPU next to an accelerator, or None (act on the task mesh)."""
+    local = jax.local_devices()
+    if any(_reserved(d) for d in local):
+        return local[-1]
+    if jax.default_backend() != "cpu":
+        return jax.local_devices(backend="cpu")[0]
+    return None
+
+
+def task_mesh(num_tasks: int, devices: int = 0) -> Mesh:
+    """A 1-D mesh named `tasks` over `devices` learner devices (0: the largest number that
+    divides `num_tasks`). Raises ConfigError if `devices` does not divide `num_tasks`, exceeds
+    the devices there are, or (several processes) leaves a process without tasks."""
+    available = learner_devices()
+    processes = jax.process_count()
+    if devices < 0 or not isinstance(devices, int):
+        raise ConfigError(f"invalid devices={devices!r}; it must be 0 (all) or a positive integer")
+    if devices > len(available):
+        raise ConfigError(
+            f"devices={devices}, but there are only {len(available)} "
+            f"{jax.default_backend()} devices for the task axis"
+        )
+    if processes > 1:  # every process steps its own tasks: all devices, equally many each
+        devices = devices or len(available)
+        if devices != len(available) or num_tasks % devices:
+            raise ConfigError(
+                f"a {processes}-process run splits the {num_tasks} tasks over all "
+                f"{len(available)} devices: devices must be 0 or {len(available)}, and "
+                f"{len(available)} must divide {num_tasks}"
+            )
+    elif devices and num_tasks % devices:
+        divisors = [d for d in range(1, len(available) + 1) if num_tasks % d == 0]
+        raise ConfigError(
+            f"devices={devices} does not divide the {num_tasks} tasks (a task lives on one "
+            f"device); valid choices here: {', '.join(map(str, divisors))} (or 0 = the largest)"
+        )
+    n = devices or max(d for d in range(1, len(available) + 1) if num_tasks % d == 0)
+    return Mesh(np.array(available[:n]), (AXIS,))
+
+
+def local_task_slice(mesh: Mesh, num_tasks: int) -> slice:
+    """The contiguous block of tasks whose shards live on this process's devices."""
+    per_device = num_tasks // mesh.devices.size
+    own = [i for i, d in enumerate(mesh.devices.flat) if d.process_index == jax.process_index()]
+    return slice(own[0] * per_device, (own[-1] + 1) * per_device)
 
 
 def shard_tasks(tree, mesh: Mesh):
-    """Place every leaf of a `[T, ...]`-stacked tree with its leading axis split over `mesh`."""
-    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
-    return jax.device_put(tree, sharding)
+    """Place every leaf of a `[T, ...]`-stacked tree with its leading axis split over `mesh`
+    (each process places its own rows of the identical host values)."""
+    return _place(tree, NamedSharding(mesh, PartitionSpec(AXIS)))
+
+
+def replicate(tree, mesh: Mesh):
+    """Place every leaf of `tree` whole on each device of `mesh` (a shared network's state)."""
+    return _place(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def _place(tree, sharding: NamedSharding):
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+
+    def place(x):
+        if isinstance(x, jax.Array) and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            data = _place(jax.random.key_data(x), sharding)
+            return jax.random.wrap_key_data(data, impl=jax.random.key_impl(x))
+        host = np.asarray(x)
+        return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+    return jax.tree.map(place, tree)
 
 
 def create_sharded(fn, mesh: Mesh):
@@ -52,6 +146,24 @@ def create_sharded(fn, mesh: Mesh):
     return jax.jit(fn, out_shardings=NamedSharding(mesh, PartitionSpec(AXIS)))()
 
 
-def replicate(tree, mesh: Mesh):
-    """Place every leaf of `tree` whole on each device of `mesh` (a shared network's state)."""
-    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+def from_local_rows(tree, mesh: Mesh, num_tasks: int):
+    """The global `[T, ...]` arrays split over `mesh` from this process's rows
+    (`local_task_slice`) of every leaf: host arrays `[T_local, ...]`."""
+    sharding = NamedSharding(mesh, PartitionSpec(AXIS))
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(
+        lambda x: jax.make_array_from_process_local_data(
+            sharding, np.asarray(x), (num_tasks, *np.shape(x)[1:])
+        ),
+        tree,
+    )
+
+
+def local_rows(x) -> np.ndarray:
+    """This process's rows of a `[T, ...]` array split over the task mesh, as a host array (the
+    whole array in a one-process run)."""
+    if x.is_fully_addressable:
+        return np.asarray(x)
+    unique = {s.index[0].start or 0: s for s in x.addressable_shards}  # one per row block
+    return np.concatenate([np.asarray(unique[start].data) for start in sorted(unique)])

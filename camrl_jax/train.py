@@ -3,6 +3,18 @@
 Parallel mode (SPEC section 2) trains every task together: each chunk of `update_every` env
 steps per task is inserted into the replay buffer in one call, then `update_every *
 updates_per_step` updates of the run's `Agent` (`camrl_jax.agents`) run in one jitted call.
+
+Acting overlaps learning (`cfg.overlap`, on by default): the update call is dispatched
+asynchronously and the next chunk's env steps act, on the acting device
+(`camrl_jax.sharding.acting_device`), with a copy of the policy taken just before that update.
+So the policies act with parameters one update call (G gradient steps) old, except in each
+epoch's first chunk, which acts with the current ones; a NaN in an update's losses is reported
+after the next chunk's env steps, before its parameters ever act. `overlap=False` acts with the
+newest parameters and waits for each update.
+
+With several processes (`camrl_jax.distributed`) each process builds and steps the
+environments of its own block of tasks (`self.local`); per-task host values are gathered, and
+process 0 writes the run directory.
 With `ALGO=sac` that is the paper's "Single SAC" row: T independent vmapped SAC agents, no term
 couples tasks; the off-policy baselines (`mtsac`, `mhsac`, `pcgrad`, `distral`, `softmodule`,
 `yolor`) are other agents in the same loop. `ALGO=ac` is on-policy (`camrl_jax.on_policy`).
@@ -21,6 +33,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from camrl_jax import distributed
 from camrl_jax import replay as rb
 from camrl_jax.agents import make_agent
 from camrl_jax.checkpoint import (
@@ -30,18 +43,29 @@ from camrl_jax.checkpoint import (
     rng_state,
     set_rng_state,
 )
-from camrl_jax.config import ConfigError, TrainConfig, replay_capacity_for, validate
+from camrl_jax.config import ALGOS, ConfigError, TrainConfig, replay_capacity_for, validate
 from camrl_jax.envs import TASK_SETS, TaskEnv, make_env
 from camrl_jax.evaluate import evaluate
 from camrl_jax.logging import RunLogger
 from camrl_jax.results import write_results
-from camrl_jax.sharding import create_sharded, task_mesh
+from camrl_jax.sharding import (
+    acting_device,
+    create_sharded,
+    from_local_rows,
+    local_rows,
+    local_task_slice,
+    task_mesh,
+)
 
 METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_loss", "alpha")
 # Config fields a resumed run may change (the rest must equal the checkpoint's).
-RESUMABLE_FIELDS = ("epochs", "out", "progress", "ckpt_every")
+RESUMABLE_FIELDS = ("epochs", "out", "progress", "ckpt_every", "devices")
 CKPT_SECONDS = 600.0  # `ckpt_every=0`: checkpoint after the first epoch this long after the last
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s")  # differ between identical runs
+# What a multi-process run supports: the parallel-mode trainer on host-stepped suites whose
+# tasks can be built apart (CAMRL's curriculum mode and the on-policy loop run in one process).
+MULTI_PROCESS_SUITES = ("metaworld", "atari")
+MULTI_PROCESS_ALGOS = tuple(a for a in ALGOS if a not in ("camrl", "ac"))
 
 
 class NonFiniteError(RuntimeError):
@@ -125,25 +149,48 @@ class Trainer:
     def __init__(
         self, cfg: TrainConfig, env: TaskEnv | None = None, replay_capacity: int | None = None
     ):
-        """`replay_capacity` overrides the config's (a resumed run keeps its checkpoint's)."""
+        """`replay_capacity` overrides the config's (a resumed run keeps its checkpoint's).
+        With several processes `env` holds this process's tasks (`make_env(..., tasks=)`)."""
         self.cfg = validate(cfg, tuple(TASK_SETS))
+        self.processes = distributed.process().count
+        self.task_names, self.local = self._task_split(env)
         # Build the environments before JAX starts its threads (async workers fork).
         self.env = env or make_env(
-            cfg.tasks, seed=cfg.seed, vector_strategy=cfg.envs, curriculum=cfg.curriculum
+            cfg.tasks,
+            seed=cfg.seed,
+            vector_strategy=cfg.envs,
+            curriculum=cfg.curriculum,
+            tasks=self.local if self.processes > 1 else None,
         )
         env = self.env
-        self.task_names = tuple(env.task_names)
-        num_tasks = env.num_tasks
-        self.mesh = task_mesh(num_tasks)
+        if self.processes == 1:
+            self.task_names, self.local = tuple(env.task_names), slice(0, env.num_tasks)
+        elif tuple(env.task_names) != self.task_names[self.local]:
+            raise ConfigError(
+                f"process {distributed.process().index} owns tasks {self.task_names[self.local]} "
+                f"but its env holds {tuple(env.task_names)}"
+            )
+        self.num_tasks = num_tasks = len(self.task_names)
+        self.mesh = task_mesh(num_tasks, cfg.devices)
+        if local_task_slice(self.mesh, num_tasks) != self.local:
+            raise ConfigError(
+                f"this process's devices hold tasks {local_task_slice(self.mesh, num_tasks)}, "
+                f"not its own {self.local}: give every process the same number of devices"
+            )
         self.agent = self.build_agent()
         k_init, self.act_key, self.update_key = jax.random.split(jax.random.key(cfg.seed), 3)
-        state = self.agent.init(k_init, num_tasks, env.action_mask)
+        mask = env.action_mask
+        state = self.agent.init(k_init, num_tasks, None if mask is None else self._gather(mask))
         self.state = self.agent.shard(state, self.mesh)
         self._init_storage(replay_capacity)
+        self._acting_device = acting_device()
         self._act = jax.jit(self._act_impl)
         self._act_deterministic = jax.jit(self.agent.act_deterministic)
+        self._set_acting(self.state)
+        self._pending = []  # metrics of dispatched updates not yet fetched and checked
+        self._local_error = None  # a non-finite value this process saw (several processes)
         self.np_rng = np.random.default_rng(cfg.seed)
-        self.stats = EpisodeStats(num_tasks)
+        self.stats = EpisodeStats(env.num_tasks)
         self.env_steps = 0  # per task
         self.update_calls = 0
         self.act_calls = 0
@@ -152,14 +199,33 @@ class Trainer:
         self.progress = None
         self.obs = env.reset()
 
+    def _task_split(self, env: TaskEnv | None) -> tuple[tuple[str, ...], slice]:
+        """The run's task names and this process's block of them; with one process both come
+        from the env once it is built (see `__init__`)."""
+        if self.processes == 1:
+            return (), slice(None)
+        suite = _suite(self.cfg)
+        if self.cfg.algo in ("camrl", "ac") or suite not in MULTI_PROCESS_SUITES:
+            raise ConfigError(
+                f"a multi-process run supports the algorithms {', '.join(MULTI_PROCESS_ALGOS)} on "
+                f"the suites {', '.join(MULTI_PROCESS_SUITES)}; got algo {self.cfg.algo!r} on "
+                f"{self.cfg.tasks!r} (run it in one process)"
+            )
+        names = tuple(getattr(env, "all_task_names", ())) or TASK_SETS[self.cfg.tasks.lower()].tasks
+        return names, distributed.process_task_slice(len(names))
+
+    def _gather(self, rows) -> np.ndarray:
+        """Every process's rows `[T_local, ...]` of a per-task host array, as `[T, ...]`."""
+        return distributed.gather_tasks(rows) if self.processes > 1 else np.asarray(rows)
+
     def build_agent(self):
         """The run's `Agent` (`camrl_jax.agents.make_agent`)."""
-        return make_agent(self.cfg, self.env)
+        return make_agent(self.cfg, self.env, self.num_tasks)
 
     def _init_storage(self, replay_capacity: int | None) -> None:
         """The replay buffer (split over the task mesh) and the jitted insert and update."""
         cfg, env = self.cfg, self.env
-        num_tasks, obs_dim, act_dim = env.num_tasks, env.obs_dim, env.act_dim
+        num_tasks, obs_dim, act_dim = self.num_tasks, env.obs_dim, env.act_dim
         buffer = dict(discrete=env.discrete, obs_dtype=env.obs_dtype)
         per_transition = rb.bytes_per_transition(obs_dim, act_dim, **buffer)
         self.capacity = replay_capacity or replay_capacity_for(cfg, num_tasks, per_transition)
@@ -171,29 +237,66 @@ class Trainer:
         self._insert = jax.jit(rb.insert, donate_argnums=0)
         num_updates = cfg.update_every * cfg.updates_per_step
         update = self.agent.make_update(cfg.sac.batch_size, num_updates)
-        self._update = jax.jit(update, donate_argnums=0)
+        # Overlap acts with the state before an update while it runs: it must stay alive.
+        self._update = jax.jit(update, donate_argnums=() if cfg.overlap else 0)
 
     def _act_impl(self, state, obs, step):
         keys = jax.random.split(jax.random.fold_in(self.act_key, step), obs.shape[0])
         return self.agent.act(state, obs, keys)
 
     # --- acting -------------------------------------------------------------------------------
+    def _set_acting(self, state) -> None:
+        """Act with `state`'s policies from now on: its `acting_view`, on the acting device (all
+        T tasks: with several processes, gathered from every process)."""
+        view = self.agent.acting_view(state)
+        if self.processes > 1:
+            device = self._acting_device or jax.local_devices()[0]
+            view = jax.device_put(distributed.fetch(view), device)
+        elif self._acting_device is not None:
+            view = jax.device_put(view, self._acting_device)
+        self._acting = view
+
+    def _all_rows(self, rows: np.ndarray) -> np.ndarray:
+        """`[T, ...]` with this process's rows `[T_local, ...]` in place, zeros elsewhere (the
+        policies act on every row; only this process's actions are used)."""
+        if self.processes == 1:
+            return rows
+        full = np.zeros((self.num_tasks, *rows.shape[1:]), rows.dtype)
+        full[self.local] = rows
+        return full
+
+    def policy_actions(self, obs: np.ndarray) -> np.ndarray:
+        """Exploration actions of this process's tasks at `obs` `[T_local, o]` (host array)."""
+        action = self._act(self._acting, self._all_rows(obs), self.act_calls)
+        self.act_calls += 1
+        return np.asarray(action)[self.local]
+
+    def random_actions(self) -> np.ndarray:
+        """Uniform random actions of this process's tasks: drawn for all T tasks, so that every
+        process's generator and the actions equal a one-process run's."""
+        if self.processes == 1:
+            return self.env.random_actions(self.np_rng)
+        return self.env.actions_from_uniform(
+            self.np_rng.uniform(size=(self.num_tasks, self.env.uniform_width))[self.local]
+        )
+
     def collect(self, num_steps: int, random: bool = False) -> rb.Transition:
-        """Step all tasks `num_steps` times; return the transitions as host arrays `[T, n, ...]`."""
+        """Step this process's tasks `num_steps` times; return the transitions as host arrays
+        `[T_local, n, ...]`."""
         env, steps = self.env, []
         for _ in range(num_steps):
             if random:
-                action = env.random_actions(self.np_rng)
+                action = self.random_actions()
             else:
-                action = np.asarray(self._act(self.state, self.obs, self.act_calls))
-                self.act_calls += 1
-                self._check_finite({"action": action.reshape(env.num_tasks, -1).mean(axis=-1)})
+                action = self.policy_actions(self.obs)
+                self._check_local({"action": action.reshape(env.num_tasks, -1).mean(axis=-1)})
             result = env.step(action)
-            self._check_finite({"reward": result.reward, "observation": result.next_obs.sum(-1)})
+            self._check_local({"reward": result.reward, "observation": result.next_obs.sum(-1)})
             steps.append((self.obs, action, result.reward, result.next_obs, result.terminated))
             self.stats.add(result.reward, result.success, result.terminated | result.truncated)
             self.obs = result.obs
             self.env_steps += 1
+        self._agree_finite()
         return self._transition(steps, axis=1)
 
     def _transition(self, steps, axis: int) -> rb.Transition:
@@ -208,35 +311,79 @@ class Trainer:
         remaining = self.cfg.prefill
         while remaining > 0:
             n = min(self.cfg.update_every, remaining)
-            self.replay = self._insert(self.replay, self.collect(n, random=True))
+            self.replay = self._insert(self.replay, self._global(self.collect(n, random=True)))
             remaining -= n
 
     # --- learning -----------------------------------------------------------------------------
-    def train_chunk(self) -> dict:
-        """`update_every` env steps per task, one insert, then one jitted call of G updates."""
-        self.replay = self._insert(self.replay, self.collect(self.cfg.update_every))
+    def _global(self, tree):
+        """Global `[T, ...]` arrays split over the task mesh from this process's host rows."""
+        return from_local_rows(tree, self.mesh, self.num_tasks)
+
+    def train_chunk(self) -> dict | None:
+        """`update_every` env steps per task, one insert, then one jitted call of G updates.
+        Returns the metrics `{name: [T]}` of this chunk's update, or with `cfg.overlap` those of
+        the previous chunk's (None in an epoch's first chunk): this one's is still running."""
+        transitions = self.collect(self.cfg.update_every)
+        metrics = self.fetch_updates()
+        self.replay = self._insert(self.replay, self._global(transitions))
         key = jax.random.fold_in(self.update_key, self.update_calls)
-        self.state, metrics = self._update(self.state, self.replay, key)
+        if self.cfg.overlap:
+            self._set_acting(self.state)  # the policies the next chunk acts with
+        self.state, update_metrics = self._update(self.state, self.replay, key)
+        self._pending.append(update_metrics)
         self.update_calls += 1
         if self.progress is not None:
-            self.progress.update(self.cfg.update_every * self.env.num_tasks)
-        metrics = jax.device_get(metrics)
-        self._check_finite(metrics)
+            self.progress.update(self.cfg.update_every * self.num_tasks)
+        if not self.cfg.overlap:
+            self._set_acting(self.state)
+            metrics = self.fetch_updates()
         return metrics
 
-    def _check_finite(self, values: dict, task: int | None = None) -> None:
+    def fetch_updates(self) -> dict | None:
+        """Wait for the dispatched updates; return their metrics `{name: [T]}` (None if none is
+        pending) after checking them for NaN/inf."""
+        if not self._pending:
+            return None
+        pending, self._pending = self._pending, []
+        for metrics in (fetched := distributed.fetch(pending)):
+            self._check_finite(metrics)
+        return fetched[-1]
+
+    def _check_finite(self, values: dict, task: int | None = None, names=None) -> None:
         """Raise `NonFiniteError` naming the task and quantity of the first NaN/inf: `values`
-        are `[T]` arrays, or scalars of task `task`."""
+        are arrays over the tasks `names` (default all T), or scalars of task `task`."""
+        names = self.task_names if names is None else names
         # Upstream quantities first: a NaN critic loss makes every later loss NaN too.
         order = sorted(values, key=lambda k: METRIC_ORDER.index(k) if k in METRIC_ORDER else 99)
         for name in order:
             bad = np.flatnonzero(~np.isfinite(np.atleast_1d(np.asarray(values[name]))))
             if bad.size:
-                task = self.task_names[bad[0] if task is None else task]
+                task = names[bad[0]] if task is None else self.task_names[task]
                 raise NonFiniteError(
                     f"non-finite {name} in task '{task}' after {self.env_steps} env steps per "
                     "task; stopping (everything written so far is kept)"
                 )
+
+    def _check_local(self, values: dict) -> None:
+        """`_check_finite` of `[T_local]` values of this process's tasks. With several
+        processes the error waits for `_agree_finite`, so that every process stops together."""
+        try:
+            self._check_finite(values, names=self.task_names[self.local])
+        except NonFiniteError as e:
+            if self.processes == 1:
+                raise
+            self._local_error = self._local_error or e
+
+    def _agree_finite(self) -> None:
+        """Several processes: raise on every process if any of them saw a non-finite value."""
+        if self.processes == 1:
+            return
+        failed = self._gather(np.array([self._local_error is not None]))
+        if failed.any():
+            first = int(np.flatnonzero(failed)[0])
+            raise self._local_error or NonFiniteError(
+                f"process {first} found a non-finite value (its error names the task); stopping"
+            )
 
     def train_epoch(self, epoch: int = 0) -> dict:
         """One epoch of this algorithm: parallel mode (every algorithm but CAMRL)."""
@@ -245,11 +392,13 @@ class Trainer:
     def parallel_epoch(self) -> dict:
         """One parallel-mode epoch: `steps_per_epoch` env steps and matching updates per task."""
         self.stats.clear()
+        self._set_acting(self.state)  # each epoch starts acting with the current policies
         chunks = [
             self.train_chunk() for _ in range(self.cfg.steps_per_epoch // self.cfg.update_every)
         ]
+        chunks = [c for c in (*chunks, self.fetch_updates()) if c is not None]
         metrics = {k: np.mean([c[k] for c in chunks], axis=0) for k in chunks[0]}
-        train_return, train_success = self.stats.means()
+        train_return, train_success = self.episode_means()
         return {
             "mode": "parallel",
             "train_return": train_return,
@@ -257,15 +406,21 @@ class Trainer:
             **metrics,
         }
 
+    def episode_means(self) -> tuple[np.ndarray, np.ndarray]:
+        """`EpisodeStats.means` of all T tasks (gathered from every process)."""
+        return tuple(self._gather(m) for m in self.stats.means())
+
     def evaluate(self) -> tuple[np.ndarray, np.ndarray]:
         """Deterministic-policy evaluation; the training episodes restart afterwards."""
-        state = self.state
-        policy = lambda obs: self._act_deterministic(state, obs)
+        self._set_acting(self.state)
+        policy = lambda obs: np.asarray(self._act_deterministic(self._acting, self._all_rows(obs)))[
+            self.local
+        ]
         with self.env.evaluation():
             result = evaluate(self.env, policy, self.cfg.eval_episodes)
         self.obs = self.env.reset()
         self.stats.discard_running()
-        return result
+        return tuple(self._gather(r) for r in result)
 
     # --- the run ------------------------------------------------------------------------------
     def run(self, run_dir: Path) -> Path:
@@ -287,9 +442,11 @@ class Trainer:
 
     def _train(self, run_dir: Path, checkpointer: Checkpointer, resumed: bool) -> None:
         cfg = self.cfg
-        logger = RunLogger(run_dir, self.task_names)
-        logger.write_config(self.describe())
-        self.progress = progress = _progress(cfg, self.env.num_tasks, self.epoch)
+        main = distributed.is_main()
+        logger = RunLogger(run_dir, self.task_names) if main else None
+        if main:
+            logger.write_config(self.describe())
+        self.progress = progress = _progress(cfg, self.num_tasks, self.epoch, enabled=main)
         start = time.perf_counter() - self.wall_time
         last_save = time.perf_counter()
         try:
@@ -300,15 +457,19 @@ class Trainer:
                 last = epoch == cfg.epochs - 1
                 if cfg.eval_episodes and (last or (epoch + 1) % max(cfg.eval_every, 1) == 0):
                     record["eval_return"], record["eval_success"] = self.evaluate()
+                restarts = self.log_worker_restarts(run_dir, epoch)
+                if restarts:
+                    record["worker_restarts"] = restarts
                 elapsed = time.perf_counter() - start
                 record.update(
                     env_steps=self.env_steps,
                     wall_time=elapsed,
-                    env_steps_per_s=self.env_steps * self.env.num_tasks / elapsed,
+                    env_steps_per_s=self.env_steps * self.num_tasks / elapsed,
                 )
-                logger.log_epoch(record)
-                if "eval_return" in record:
-                    write_results(run_dir, self.task_names, record)
+                if main:
+                    logger.log_epoch(record)
+                    if "eval_return" in record:
+                        write_results(run_dir, self.task_names, record)
                 self.epoch, self.wall_time = epoch + 1, elapsed
                 due = (
                     (epoch + 1) % cfg.ckpt_every == 0
@@ -321,14 +482,26 @@ class Trainer:
                 progress.set_postfix(epoch=epoch + 1)
         finally:
             progress.close()
-            logger.close()
+            if logger is not None:
+                logger.close()
+
+    def log_worker_restarts(self, run_dir: Path, epoch: int) -> int:
+        """Append this epoch's env-worker restarts (`TaskEnv.pop_worker_restarts`, each naming
+        its task) to `<run_dir>/events.log`; return how many there were over all processes."""
+        events = self.env.pop_worker_restarts()
+        if events:
+            where = f" process {distributed.process().index}" if self.processes > 1 else ""
+            with open(Path(run_dir) / "events.log", "a", encoding="utf-8") as f:
+                f.writelines(f"epoch {epoch}{where}: {event}\n" for event in events)
+        return int(self._gather(np.array([len(events)])).sum())
 
     # --- checkpoints --------------------------------------------------------------------------
     def checkpoint_arrays(self) -> dict:
         """The arrays a resume needs: agents with their optimiser states, the replay buffer and
         the observations to act on next. (The JAX keys follow from the seed; their counters are
         in `checkpoint_host`.)"""
-        return {"agents": self.state, "replay": self.replay, "obs": np.asarray(self.obs)}
+        obs = np.asarray(self.obs) if self.processes == 1 else self._global(self.obs)
+        return {"agents": self.state, "replay": self.replay, "obs": obs}
 
     def checkpoint_host(self) -> dict:
         """The JSON part of a checkpoint: counters, RNG states, running episode statistics, the
@@ -340,9 +513,11 @@ class Trainer:
             "act_calls": self.act_calls,
             "wall_time": self.wall_time,
             "np_rng": rng_state(self.np_rng),
-            "running_return": self.stats.running.tolist(),
-            "running_success": self.stats.succeeded.tolist(),
-            "env": self.env.get_state(),
+            "running_return": self._gather(self.stats.running).tolist(),
+            "running_success": self._gather(self.stats.succeeded).tolist(),
+            # Several processes: each env's state stays with its process; a resume restarts
+            # the episodes.
+            "env": self.env.get_state() if self.processes == 1 else None,
             "task_names": list(self.task_names),
             "replay_capacity_per_task": self.capacity,
             "config": dataclasses.asdict(self.cfg),
@@ -367,12 +542,12 @@ class Trainer:
     def load_checkpoint(self, arrays: dict, host: dict) -> None:
         """Put the restored `arrays` and `host` state into this trainer and its environments."""
         self.state, self.replay = arrays["agents"], arrays.get("replay")
-        self.obs = np.array(arrays["obs"])  # a writable host copy
+        self.obs = np.array(local_rows(arrays["obs"]))  # a writable host copy
         for name in ("epoch", "env_steps", "update_calls", "act_calls", "wall_time"):
             setattr(self, name, host[name])
         set_rng_state(self.np_rng, host["np_rng"])
-        self.stats.running[:] = host["running_return"]
-        self.stats.succeeded[:] = host["running_success"]
+        self.stats.running[:] = np.asarray(host["running_return"])[self.local]
+        self.stats.succeeded[:] = np.asarray(host["running_success"])[self.local]
         if host["env"] is None:
             print(
                 f"warning: {type(self.env).__name__} cannot save its state; the resumed run "
@@ -399,7 +574,7 @@ class Trainer:
         self.env.close()
 
 
-def _progress(cfg: TrainConfig, num_tasks: int, done_epochs: int = 0):
+def _progress(cfg: TrainConfig, num_tasks: int, done_epochs: int = 0, enabled: bool = True):
     from tqdm import tqdm
 
     per_epoch = cfg.steps_per_epoch * num_tasks
@@ -408,7 +583,7 @@ def _progress(cfg: TrainConfig, num_tasks: int, done_epochs: int = 0):
         initial=done_epochs * per_epoch,
         unit="step",
         unit_scale=True,
-        disable=not cfg.progress,
+        disable=not (cfg.progress and enabled),
         desc=f"{cfg.algo} {cfg.tasks}",
         smoothing=0.1,
     )

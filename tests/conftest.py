@@ -34,17 +34,24 @@ def tiny_train_config(**changes) -> TrainConfig:
 
 
 class FakeTaskEnv(TaskEnv):
-    """T deterministic linear systems with a time limit; `nan_after` injects a NaN reward."""
+    """T deterministic linear systems with a time limit; `nan_after` injects a NaN reward into
+    task 1 after that many steps; `tasks` keeps a block of the T tasks (a process's share)."""
 
-    def __init__(self, num_tasks=3, obs_dim=5, act_dim=2, horizon=6, seed=0, nan_after=None):
-        self.task_names = tuple(f"fake-{i}" for i in range(num_tasks))
-        self.num_tasks, self.obs_dim, self.act_dim = num_tasks, obs_dim, act_dim
+    def __init__(
+        self, num_tasks=3, obs_dim=5, act_dim=2, horizon=6, seed=0, nan_after=None, tasks=None
+    ):
+        tasks = slice(None) if tasks is None else tasks
+        self.all_task_names = tuple(f"fake-{i}" for i in range(num_tasks))
+        self.task_names = self.all_task_names[tasks]
+        self._rows = np.arange(num_tasks)[tasks]  # global task indices
+        self.num_tasks, self.obs_dim, self.act_dim = len(self.task_names), obs_dim, act_dim
         self.action_low = -np.ones(act_dim, np.float32)
         self.action_high = np.ones(act_dim, np.float32)
         self.max_episode_steps, self.discrete = horizon, False
         rng = np.random.default_rng(seed)
-        self._mix = rng.normal(size=(num_tasks, act_dim, obs_dim)).astype(np.float32) * 0.1
-        self._start = rng.normal(size=(num_tasks, obs_dim)).astype(np.float32)
+        mix = rng.normal(size=(num_tasks, act_dim, obs_dim)).astype(np.float32) * 0.1
+        self._mix, self._start = mix[tasks], rng.normal(size=(num_tasks, obs_dim))[tasks]
+        self._start = self._start.astype(np.float32)
         self._nan_after, self._calls = nan_after, 0
         self.reset()
 
@@ -61,7 +68,7 @@ class FakeTaskEnv(TaskEnv):
         next_obs = (0.9 * obs + np.einsum("ta,tao->to", actions, mix)).astype(np.float32)
         reward = -np.square(next_obs).sum(-1).astype(np.float32)
         if self._nan_after is not None and self._calls > self._nan_after:
-            reward[tasks == 1] = np.nan
+            reward[self._rows[tasks] == 1] = np.nan
         self._t[tasks] += 1
         truncated = self._t[tasks] >= self.max_episode_steps
         obs = np.where(truncated[:, None], self._start[tasks], next_obs).astype(np.float32)

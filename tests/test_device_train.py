@@ -56,7 +56,8 @@ def pair(host_cls, device_cls, config):
 
 
 def test_on_device_parallel_epoch_equals_the_host_driven_epoch():
-    host, device = pair(Trainer, OnDeviceTrainer, cfg(algo="sac"))
+    # The on-device epoch acts with the newest parameters, as the host loop without overlap.
+    host, device = pair(Trainer, OnDeviceTrainer, cfg(algo="sac", overlap=False))
     rec_host, rec_device = host.train_epoch(0), device.train_epoch(0)
     assert_close(host.state, device.state)
     assert_close(host.replay, device.replay)

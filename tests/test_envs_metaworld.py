@@ -325,6 +325,7 @@ def test_fake_autoreset_success_and_termination(strategy: str, shared_memory: bo
 
 def test_async_worker_failure_is_reported() -> None:
     env = _fake_env("async")
+    env.max_worker_restarts = 0  # report the first failure (restarts: test_worker_restart.py)
     env.reset()
     with pytest.raises(RuntimeError, match=r"worker of task 1 \(fake1\) failed on 'step'.*boom"):
         env.step_task(1, np.array([1.0, 0.0]))

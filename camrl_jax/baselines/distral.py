@@ -35,7 +35,7 @@ import optax
 from flax import struct
 
 from camrl_jax import replay as rb
-from camrl_jax.agents import Agent
+from camrl_jax.agents import POLICY_FIELDS, Agent, keep_fields
 from camrl_jax.config import DistralConfig, SACConfig
 from camrl_jax.nets import (
     make_networks,
@@ -384,4 +384,10 @@ def make_distral(
     def make_update(batch_size: int, num_updates: int) -> Callable:
         return make_distral_update(distral, batch_size, num_updates)
 
-    return Agent(distral.init, distral.act, distral.act_deterministic, make_update, shard_distral)
+    def acting_view(state: DistralState) -> DistralState:
+        return DistralState(keep_fields(*POLICY_FIELDS)(state.tasks), None)
+
+    return Agent(
+        distral.init, distral.act, distral.act_deterministic, make_update, shard_distral,
+        acting_view,
+    )  # fmt: skip

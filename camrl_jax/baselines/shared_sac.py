@@ -41,7 +41,7 @@ import optax
 from flax import struct
 
 from camrl_jax import replay as rb
-from camrl_jax.agents import Agent
+from camrl_jax.agents import POLICY_FIELDS, Agent, keep_fields
 from camrl_jax.baselines.networks import SharedNetworks
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import masked_log_softmax, sample_tanh_gaussian
@@ -374,4 +374,7 @@ def make_shared_sac(
     def make_update(batch_size: int, num_updates: int):
         return make_shared_update(shared, batch_size, num_updates)
 
-    return Agent(shared.init, shared.act, shared.act_deterministic, make_update, replicate)
+    return Agent(
+        shared.init, shared.act, shared.act_deterministic, make_update, replicate,
+        keep_fields(*POLICY_FIELDS),
+    )  # fmt: skip

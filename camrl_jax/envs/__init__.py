@@ -28,7 +28,12 @@ __all__ = [
 
 
 def make_env(
-    suite_name: str, *, seed: int, vector_strategy: str = "async", curriculum: str = ""
+    suite_name: str,
+    *,
+    seed: int,
+    vector_strategy: str = "async",
+    curriculum: str = "",
+    tasks: slice | None = None,
 ) -> TaskEnv:
     """Build the registered task set `suite_name` (case-insensitive, e.g. 'mt10') as a `TaskEnv`.
 
@@ -36,6 +41,9 @@ def make_env(
     identical trajectories for identical actions). ``vector_strategy`` is 'async' (one worker
     process per task) or 'sync' (in-process). ``curriculum`` is MiniGrid's training curriculum
     ('mrcl' or 'none'; '' = the suite default, 'mrcl'); other suites accept only '' or 'none'.
+    ``tasks`` builds only that block of the set's tasks, each exactly as in the whole set (a
+    process of a multi-process run; Meta-World and Atari); ``env.all_task_names`` names the
+    whole set either way.
     Raises `UnknownTaskSetError` for an unknown name, ValueError for an unknown strategy or
     curriculum, and `MissingDependencyError` when an optional simulator is not installed.
     """
@@ -46,22 +54,35 @@ def make_env(
             f"curriculum {curriculum!r} is only for minigrid9; valid choices for "
             f"{suite_name}: 'none'"
         )
-    if task_set.suite == "metaworld":
+    if tasks is not None and task_set.suite not in ("metaworld", "atari"):
+        raise ValueError(
+            f"suite {task_set.suite!r} builds all its tasks together; only metaworld and atari "
+            "build a block of them (multi-process runs)"
+        )
+    env = _build(suite_name, task_set.suite, seed, vector_strategy, curriculum, tasks)
+    env.all_task_names = task_set.tasks if tasks is not None else tuple(env.task_names)
+    return env
+
+
+def _build(suite_name, suite, seed, vector_strategy, curriculum, tasks) -> TaskEnv:
+    if suite == "metaworld":
         from camrl_jax.envs.metaworld import make_metaworld_env
 
-        return make_metaworld_env(suite_name, seed=seed, vector_strategy=vector_strategy)
-    if task_set.suite == "minigrid":
+        return make_metaworld_env(
+            suite_name, seed=seed, vector_strategy=vector_strategy, tasks=tasks
+        )
+    if suite == "minigrid":
         from camrl_jax.envs.minigrid import make_minigrid_env
 
         return make_minigrid_env(
             suite_name, seed=seed, vector_strategy=vector_strategy, curriculum=curriculum or "mrcl"
         )
-    if task_set.suite == "brax":
+    if suite == "brax":
         from camrl_jax.envs.brax import make_brax_env
 
         return make_brax_env(suite_name, seed=seed)
-    if task_set.suite == "atari":
+    if suite == "atari":
         from camrl_jax.envs.atari import make_atari_env
 
-        return make_atari_env(suite_name, seed=seed, vector_strategy=vector_strategy)
-    raise NotImplementedError(f"suite {task_set.suite!r} has no adapter yet")
+        return make_atari_env(suite_name, seed=seed, vector_strategy=vector_strategy, tasks=tasks)
+    raise NotImplementedError(f"suite {suite!r} has no adapter yet")

@@ -95,8 +95,10 @@ def make_atari_env(
     seed: int,
     vector_strategy: str = "async",
     max_episode_steps: int = MAX_EPISODE_STEPS,
+    tasks: slice | None = None,
 ) -> AtariTaskEnv:
     """Build registered Atari task set `name` ('atari10'); game ``t`` is seeded with ``seed + t``.
+    Only its block `tasks` if given (each game as in the whole set).
 
     ``vector_strategy`` is 'async' (one subprocess per game, frames through shared memory) or
     'sync' (in-process; same seed and actions -> identical trajectories). ``max_episode_steps``
@@ -113,13 +115,15 @@ def make_atari_env(
     _import_ale()
     for game_id in task_set.tasks:
         gym.spec(game_id)  # an unknown id fails here, before any worker starts
+    indices = range(len(task_set.tasks))[tasks or slice(None)]
+    names = tuple(task_set.tasks[t] for t in indices)
     env_fns = [
         partial(make_game, game_id, seed=int(seed) + t, max_episode_steps=int(max_episode_steps))
-        for t, game_id in enumerate(task_set.tasks)
+        for game_id, t in zip(names, indices)
     ]
     vec = make_vector_env(env_fns, vector_strategy, shared_memory=True, copy=False)
     try:
-        return AtariTaskEnv(vec, task_set.tasks, max_episode_steps=int(max_episode_steps))
+        return AtariTaskEnv(vec, names, max_episode_steps=int(max_episode_steps))
     except BaseException:
         vec.close()
         raise

@@ -105,12 +105,20 @@ class TaskEnv(abc.ABC):
     def random_actions(self, rng: np.random.Generator) -> np.ndarray:
         """Uniform random actions: in the action box, [T, act_dim] float32 (continuous), or
         uniform over each task's valid actions, [T] int32 (discrete)."""
+        return self.actions_from_uniform(rng.uniform(size=(self.num_tasks, self.uniform_width)))
+
+    @property
+    def uniform_width(self) -> int:
+        """Uniform draws per task that `actions_from_uniform` turns into one action."""
+        return 1 if self.discrete else self.act_dim
+
+    def actions_from_uniform(self, u: np.ndarray) -> np.ndarray:
+        """The actions `random_actions` makes of draws `u` [T, uniform_width] in [0, 1)."""
         if self.discrete:
             mask = self.action_mask
-            u = rng.uniform(size=(self.num_tasks, 1)) * mask.sum(axis=1, keepdims=True)
+            u = u * mask.sum(axis=1, keepdims=True)
             # index of the ceil(u)-th valid action
             return np.argmax(np.cumsum(mask, axis=1) > u, axis=1).astype(np.int32)
-        u = rng.uniform(size=(self.num_tasks, self.act_dim))
         return (self.action_low + u * (self.action_high - self.action_low)).astype(np.float32)
 
     def evaluation(self) -> contextlib.AbstractContextManager:
@@ -135,6 +143,12 @@ class TaskEnv(abc.ABC):
         """Put the environments into `state`, from `get_state` of an env of the same task set
         and seed; raises ValueError naming what does not fit."""
         raise NotImplementedError(f"{type(self).__name__} cannot restore an environment state")
+
+    def pop_worker_restarts(self) -> list[str]:
+        """The env (worker) restarts since the last call, oldest first, one line each naming
+        the task: "restarted the env worker of task '<name>' (index <t>): <reason>". Suites
+        that never restart an env return []."""
+        return []
 
     _closed: bool = False  # set by `close` in adapters that check it
 

@@ -58,15 +58,21 @@ def _env_fns(name: str, seed: int) -> list[Callable[[], gym.Env]]:
     ]
 
 
-def _build_vector_env(name: str, seed: int, vector_strategy: str) -> gym.vector.VectorEnv:
-    """The vector env (SAME_STEP autoreset) of registered task set `name`, each env wrapped
-    for snapshots; an async one sends observations through pipes (no shared memory)."""
-    env_fns = [snapshot.wrap_env_fn(fn) for fn in _env_fns(name, seed)]
+def _build_vector_env(
+    name: str, seed: int, vector_strategy: str, tasks: slice = slice(None)
+) -> gym.vector.VectorEnv:
+    """The vector env (SAME_STEP autoreset) of the block `tasks` of registered task set `name`,
+    each env wrapped for snapshots; an async one sends observations through pipes (no shared
+    memory)."""
+    env_fns = [snapshot.wrap_env_fn(fn) for fn in _env_fns(name, seed)[tasks]]
     return make_vector_env(env_fns, vector_strategy, shared_memory=False)
 
 
-def make_metaworld_env(name: str, *, seed: int, vector_strategy: str = "async") -> MetaWorldTaskEnv:
-    """Build registered Meta-World task set `name` (e.g. 'mt10'), seeded at construction.
+def make_metaworld_env(
+    name: str, *, seed: int, vector_strategy: str = "async", tasks: slice | None = None
+) -> MetaWorldTaskEnv:
+    """Build registered Meta-World task set `name` (e.g. 'mt10'), seeded at construction; only
+    its block `tasks` if given (each env as in the whole set).
 
     Meta-World ignores ``reset(seed=)``: goals and env RNGs are seeded here, so a run with the
     same seed and actions is exactly reproducible. ``vector_strategy`` is 'async' (one
@@ -77,13 +83,14 @@ def make_metaworld_env(name: str, *, seed: int, vector_strategy: str = "async") 
     task_set = TASK_SETS[key]
     if task_set.suite != "metaworld":
         raise ValueError(f"task set {name!r} belongs to suite {task_set.suite!r}, not metaworld")
-    vec = _build_vector_env(key, int(seed), vector_strategy)
+    tasks = slice(None) if tasks is None else tasks
+    vec = _build_vector_env(key, int(seed), vector_strategy, tasks)
     try:
         horizons = set(vec.get_attr("max_path_length"))
         if len(horizons) != 1:
             raise RuntimeError(f"tasks of {name!r} have different horizons {sorted(horizons)}")
         return MetaWorldTaskEnv(
-            vec, task_set.tasks, max_episode_steps=horizons.pop(), seed=int(seed)
+            vec, task_set.tasks[tasks], max_episode_steps=horizons.pop(), seed=int(seed)
         )
     except BaseException:
         vec.close()
