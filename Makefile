@@ -16,6 +16,8 @@ PRIOR ?=
 CURRICULUM ?=
 CKPT_EVERY ?=
 RESUME ?=
+DEVICES ?=
+OVERLAP ?=
 # make compare options
 ALGOS ?= camrl,sac
 SEEDS ?= 1
@@ -29,7 +31,8 @@ COMMON_ARGS = --tasks $(TASKS) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(OUT),--
 	$(if $(CURRICULUM),--curriculum $(CURRICULUM))
 EXPERIMENT_ARGS = $(COMMON_ARGS) --algo $(ALGO) $(if $(SEED),--seed $(SEED)) \
 	$(if $(filter-out 1,$(SEEDS)),--seeds $(SEEDS)) $(if $(CKPT_EVERY),--ckpt-every $(CKPT_EVERY)) \
-	$(if $(filter 1,$(RESUME)),--resume)
+	$(if $(filter 1,$(RESUME)),--resume) $(if $(DEVICES),--devices $(DEVICES)) \
+	$(if $(filter 0,$(OVERLAP)),--no-overlap)
 
 .PHONY: setup test experiment compare figures bench lint format clean
 

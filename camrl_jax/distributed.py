@@ -121,6 +121,14 @@ def gather_tasks(x) -> np.ndarray:
     return gathered.view(x.dtype).reshape(-1, *x.shape[1:])
 
 
+def barrier(name: str) -> None:
+    """Wait until every process gets here (no-op in a one-process run)."""
+    if _process.count > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
 def fetch(tree):
     """Host copies of a tree of global (task-sharded or replicated) arrays, on every process."""
     import jax

@@ -78,9 +78,10 @@ def acting_device():
 
 
 def task_mesh(num_tasks: int, devices: int = 0) -> Mesh:
-    """A 1-D mesh named `tasks` over `devices` learner devices (0: the largest number that
-    divides `num_tasks`). Raises ConfigError if `devices` does not divide `num_tasks`, exceeds
-    the devices there are, or (several processes) leaves a process without tasks."""
+    """A 1-D mesh named `tasks` over `devices` learner devices (0: the largest count that
+    divides `num_tasks`). With P processes the count is a multiple of P: each process gives
+    its first `devices / P`, in process order. Raises ConfigError if `devices` does not divide
+    `num_tasks`, is not such a multiple, or exceeds the devices there are."""
     available = learner_devices()
     processes = jax.process_count()
     if devices < 0 or not isinstance(devices, int):
@@ -90,22 +91,24 @@ def task_mesh(num_tasks: int, devices: int = 0) -> Mesh:
             f"devices={devices}, but there are only {len(available)} "
             f"{jax.default_backend()} devices for the task axis"
         )
-    if processes > 1:  # every process steps its own tasks: all devices, equally many each
-        devices = devices or len(available)
-        if devices != len(available) or num_tasks % devices:
-            raise ConfigError(
-                f"a {processes}-process run splits the {num_tasks} tasks over all "
-                f"{len(available)} devices: devices must be 0 or {len(available)}, and "
-                f"{len(available)} must divide {num_tasks}"
-            )
-    elif devices and num_tasks % devices:
-        divisors = [d for d in range(1, len(available) + 1) if num_tasks % d == 0]
+    per_process = len(available) // processes
+    counts = [k * processes for k in range(1, per_process + 1) if num_tasks % (k * processes) == 0]
+    if not counts:
+        raise ConfigError(
+            f"{processes} processes cannot split the {num_tasks} tasks evenly: use a process "
+            f"count that divides {num_tasks}"
+        )
+    if devices and devices not in counts:
+        each = " (the same number on every process)" if processes > 1 else ""
         raise ConfigError(
             f"devices={devices} does not divide the {num_tasks} tasks (a task lives on one "
-            f"device); valid choices here: {', '.join(map(str, divisors))} (or 0 = the largest)"
+            f"device{each}); valid choices here: {', '.join(map(str, counts))} (or 0 = the "
+            "largest)"
         )
-    n = devices or max(d for d in range(1, len(available) + 1) if num_tasks % d == 0)
-    return Mesh(np.array(available[:n]), (AXIS,))
+    n = devices or counts[-1]
+    of_process = lambda p: [d for d in available if d.process_index == p]
+    chosen = [d for p in range(processes) for d in of_process(p)[: n // processes]]
+    return Mesh(np.array(chosen), (AXIS,))
 
 
 def local_task_slice(mesh: Mesh, num_tasks: int) -> slice:

@@ -428,13 +428,15 @@ class Trainer:
         directory. A directory with a checkpoint is resumed from its latest one: `metrics.jsonl`
         keeps the epochs before it and the run goes on from there."""
         run_dir = check_run_dir(Path(run_dir))
+        resumed = has_checkpoint(run_dir)
+        distributed.barrier("run directory checked")  # before process 0 writes into it
         checkpointer = Checkpointer(run_dir)
         try:
-            resumed = has_checkpoint(run_dir)
             if resumed:
                 self.restore(checkpointer)
-                keep_metrics_before(run_dir / "metrics.jsonl", self.epoch)
-                print(f"resuming {run_dir} after epoch {self.epoch}", file=sys.stderr)
+                if distributed.is_main():
+                    keep_metrics_before(run_dir / "metrics.jsonl", self.epoch)
+                    print(f"resuming {run_dir} after epoch {self.epoch}", file=sys.stderr)
             self._train(run_dir, checkpointer, resumed)
         finally:
             checkpointer.close()
@@ -618,6 +620,8 @@ def _suite(cfg: TrainConfig) -> str:
 def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
     """Train one run from `cfg` and return its run directory; a run directory with a
     checkpoint is resumed (see `Trainer.run`)."""
+    if distributed.process().count > 1 and not cfg.out:
+        raise ConfigError("a multi-process run needs OUT: every process writes the same run")
     run_dir = check_run_dir(run_dir_for(validate(cfg, tuple(TASK_SETS))))
     capacity = saved_replay_capacity(cfg, run_dir) if has_checkpoint(run_dir) else None
     trainer = make_trainer(cfg, env, replay_capacity=capacity)

@@ -19,9 +19,14 @@ single-task updates that follow it.
 `brax`: env-steps/s of the on-device Brax epoch against the same suite stepped from Python
 through the generic trainer, and env-only rates of both (a jitted scan, a Python loop).
 
-`train`: end-to-end env-steps/s of the training loop, with `env_only_steps_per_s` (random
+`train`: end-to-end env-steps/s of the training loop with acting overlapped with learning
+(`env_steps_per_s`) and without (`sequential_steps_per_s`), with `env_only_steps_per_s` (random
 actions, no learning) and `update_only_steps_per_s` (updates alone, converted to env steps at
 the update-to-data ratio), all measured in the same run. Env steps count every task's step.
+Each phase also reports the CPU cores it kept busy (this process and its env workers), and
+`cpu_bound_ceiling_steps_per_s` is the most any schedule could reach if env stepping and
+updates shared the machine's cores at those costs: `cores / (env_core_s + update_core_s)` per
+env step.
 """
 
 from __future__ import annotations
@@ -244,7 +249,40 @@ def bench_camrl(args) -> dict:
     }
 
 
+class _CoreMeter:
+    """CPU seconds of this process and its live children (env workers), via psutil."""
+
+    def __init__(self):
+        import psutil
+
+        self.me = psutil.Process()
+
+    def cpu_seconds(self) -> float:
+        total = 0.0
+        for p in [self.me, *self.me.children(recursive=True)]:
+            try:
+                t = p.cpu_times()
+                total += t.user + t.system
+            except Exception:  # a worker that just exited
+                pass
+        return total
+
+
+def _timed_cores(fn, seconds: float, meter: _CoreMeter) -> tuple[int, float, float]:
+    """`_timed` plus the cores kept busy meanwhile: `(calls, elapsed, cores)`."""
+    fn()
+    start_cpu, start = meter.cpu_seconds(), time.perf_counter()
+    calls = 0
+    while time.perf_counter() - start < seconds:
+        fn()
+        calls += 1
+    elapsed = time.perf_counter() - start
+    return calls, elapsed, (meter.cpu_seconds() - start_cpu) / elapsed
+
+
 def bench_train(args) -> dict:
+    import os
+
     import jax
     import numpy as np
 
@@ -255,40 +293,59 @@ def bench_train(args) -> dict:
         tasks=args.tasks, envs=args.envs, prefill=args.prefill, progress=False, epochs=1000
     )
     trainer = Trainer(cfg)
+    meter = _CoreMeter()
     try:
-        num_tasks, utd = trainer.env.num_tasks, cfg.updates_per_step
+        num_tasks, utd = trainer.num_tasks, cfg.updates_per_step
         trainer.prefill()
         rng = np.random.default_rng(0)
-        env_calls, env_s = _timed(
-            lambda: trainer.env.step(trainer.env.random_actions(rng)), args.seconds
+        env_calls, env_s, env_cores = _timed_cores(
+            lambda: trainer.env.step(trainer.env.random_actions(rng)), args.seconds, meter
         )
 
         def update():
             trainer.state, m = trainer._update(trainer.state, trainer.replay, jax.random.key(0))
             jax.block_until_ready(m)
 
-        upd_calls, upd_s = _timed(update, args.seconds)
-        trainer.obs = trainer.env.reset()
-        chunk_calls, chunk_s = _timed(trainer.train_chunk, args.seconds)
+        upd_calls, upd_s, upd_cores = _timed_cores(update, args.seconds, meter)
+        rates = {}
+        for overlap in (True, False):
+            trainer.cfg = cfg.replace(overlap=overlap)
+            trainer.obs = trainer.env.reset()
+            trainer.parallel_epoch()  # warm-up, and the next epoch's start (acting refreshed)
+
+            def chunk():
+                trainer.train_chunk()
+
+            calls, elapsed, cores = _timed_cores(chunk, args.seconds, meter)
+            trainer.fetch_updates()  # the last update (overlap), outside the timing
+            rates[overlap] = (calls * cfg.update_every * num_tasks / elapsed, cores)
     finally:
         trainer.close()
     env_only = env_calls * num_tasks / env_s
     update_only = upd_calls * cfg.update_every * utd * num_tasks / upd_s / utd
-    end_to_end = chunk_calls * cfg.update_every * num_tasks / chunk_s
-    sequential = 1.0 / (1.0 / env_only + 1.0 / update_only)
+    (end_to_end, e2e_cores), (sequential, seq_cores) = rates[True], rates[False]
+    machine_cores = len(os.sched_getaffinity(0))
+    core_s_per_step = env_cores / env_only + upd_cores / update_only
     return {
         "bench": "train",
         "tasks": args.tasks,
         "envs": args.envs,
         "num_tasks": num_tasks,
         "devices": trainer.mesh.devices.size,
+        "acting_device": str(trainer._acting_device),
         "update_every": cfg.update_every,
         "env_steps_per_s": round(end_to_end, 1),
+        "sequential_steps_per_s": round(sequential, 1),
         "env_only_steps_per_s": round(env_only, 1),
         "update_only_steps_per_s": round(update_only, 1),
-        "sequential_ceiling_steps_per_s": round(sequential, 1),
-        "fraction_of_sequential": round(end_to_end / sequential, 3),
         "fraction_of_overlapped": round(end_to_end / min(env_only, update_only), 3),
+        "speedup_vs_sequential": round(end_to_end / sequential, 3),
+        "cores": machine_cores,
+        "env_only_cores": round(env_cores, 2),
+        "update_only_cores": round(upd_cores, 2),
+        "end_to_end_cores": round(e2e_cores, 2),
+        "sequential_cores": round(seq_cores, 2),
+        "cpu_bound_ceiling_steps_per_s": round(machine_cores / core_s_per_step, 1),
         "replay_bytes": trainer.replay_bytes,
         **_peak_memory_mb(),
     }

@@ -74,6 +74,24 @@ def parse_args(argv=None) -> argparse.Namespace:
         action="store_true",
         help="Brax: step the environments from Python instead of running epochs on device",
     )
+    p.add_argument(
+        "--devices",
+        type=int,
+        help="devices the task axis is split over; must divide the task count (default 0: the "
+        "most that divide it; on a CPU, one host device per core)",
+    )
+    p.add_argument(
+        "--no-overlap",
+        action="store_true",
+        help="act with the newest parameters and wait for each update (default: act with the "
+        "previous update's while the next one runs)",
+    )
+    multi = p.add_argument_group(
+        "multi-process runs (or CAMRL_COORDINATOR, CAMRL_NUM_PROCESSES, CAMRL_PROCESS_ID)"
+    )
+    multi.add_argument("--coordinator", help="HOST:PORT of process 0, the coordinator")
+    multi.add_argument("--num-processes", type=int, help="how many processes take part")
+    multi.add_argument("--process-id", type=int, help="this process's id, 0 .. N-1")
     return p.parse_args(argv)
 
 
@@ -94,6 +112,7 @@ def config_from_args(args: argparse.Namespace):
         "eval_episodes",
         "replay_capacity",
         "ckpt_every",
+        "devices",
     )
     changes = {f: getattr(args, f) for f in fields if getattr(args, f) not in (None, "")}
     if args.preset == "paper" and args.epochs is None:
@@ -111,6 +130,7 @@ def config_from_args(args: argparse.Namespace):
         **changes,
         progress=not args.no_progress,
         on_device=not args.host_loop,
+        overlap=not args.no_overlap,
         sac=sac,
         camrl=camrl,
         distral=DistralConfig(**distral),
@@ -119,9 +139,19 @@ def config_from_args(args: argparse.Namespace):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    use_all_cpu_cores()
-    from camrl_jax.checkpoint import CheckpointError, CheckpointMismatchError
+    from camrl_jax import distributed
     from camrl_jax.config import ConfigError
+
+    try:
+        launch = distributed.launch_options(args.coordinator, args.num_processes, args.process_id)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    processes = launch[1] if launch else 1
+    use_all_cpu_cores(args.devices // processes if args.devices else None)
+    if launch:
+        distributed.initialize(*launch)
+    from camrl_jax.checkpoint import CheckpointError, CheckpointMismatchError
     from camrl_jax.envs import MissingDependencyError
     from camrl_jax.train import NonFiniteError, train
 
@@ -142,7 +172,7 @@ def main(argv=None) -> int:
     except NonFiniteError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    if not args.no_figures:
+    if not args.no_figures and distributed.is_main():
         out = run_dirs[0] if len(run_dirs) == 1 else run_dirs[0].parent
         _figures(run_dirs, out / "figures")
     return 0

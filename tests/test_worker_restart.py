@@ -290,3 +290,36 @@ def test_restart_seed_is_deterministic() -> None:
     assert len(seeds) == 6 and all(0 <= s < 2**32 for s in seeds)
     assert restart_seed(SEED, 1, 2) == restart_seed(SEED, 1, 2) != restart_seed(SEED + 1, 1, 2)
     assert restart_seed(None, 1, 2) is None
+
+
+def test_training_run_survives_a_killed_worker(tmp_path) -> None:
+    """A SIGKILLed env worker mid-run: the run finishes, the restart is in `events.log` with
+    its task's name and counted in that epoch's record; the other epochs have none."""
+    import json
+
+    import jax
+    from conftest import tiny_train_config
+
+    from camrl_jax.train import train
+
+    env = _make("async")
+    step, calls = env.step, [0]
+
+    def step_and_kill(actions):
+        calls[0] += 1
+        if calls[0] == 20:  # after the 16 prefill steps, inside epoch 0
+            worker = env.vector_env.processes[1]
+            os.kill(worker.pid, signal.SIGKILL)
+            worker.join(5.0)
+        return step(actions)
+
+    env.step = step_and_kill
+    with jax.disable_jit(False):  # a real (tiny) run: jitted
+        run_dir = train(tiny_train_config(algo="sac", out=str(tmp_path / "run")), env)
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in records] == [0, 1]
+    assert [r.get("worker_restarts", 0) for r in records] == [1, 0]
+    events = (run_dir / "events.log").read_text().splitlines()
+    assert len(events) == 1 and events[0].startswith("epoch 0: restarted the env worker of task")
+    assert "'c1'" in events[0] and "SIGKILL" in events[0]
+    assert not any(p.is_alive() for p in env.vector_env.processes)  # `train` closed the env
