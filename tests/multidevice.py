@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 T = 4  # tasks: 4 devices or 2 processes hold 1 or 2 each
+ALGOS_ACROSS_PROCESSES = ("distral",)
 
 
 def config(algo: str, **changes):
@@ -52,7 +53,7 @@ def sharded() -> None:
     from camrl_jax.train import NonFiniteError, make_trainer
 
     assert len(jax.devices()) == 4, jax.devices()
-    for algo in ("sac", "mtsac", "camrl"):
+    for algo in ("distral", "camrl"):  # split and replicated leaves; CAMRL's computations
         runs = []
         for devices in (4, 1):
             trainer = make_trainer(config(algo, devices=devices), FakeTaskEnv(num_tasks=T))
@@ -91,8 +92,9 @@ def sharded() -> None:
 
 
 def run(out: str, process_id: int | None = None, processes: int = 1, port: int = 0) -> None:
-    """Train `sac` and `mtsac` on 4 fake tasks into `out/<algo>`, save the final parameters as
-    `out/<algo>.npz` (process 0). Several processes each step their own 2 tasks."""
+    """Train Distral (per-task learners split over the devices, `pi_0` replicated: its gradient
+    is reduced across the processes) on 4 fake tasks into `out/<algo>`, save the final
+    parameters as `out/<algo>.npz` (process 0). Several processes each step their own 2 tasks."""
     from conftest import FakeTaskEnv
 
     from camrl_jax import distributed
@@ -101,7 +103,7 @@ def run(out: str, process_id: int | None = None, processes: int = 1, port: int =
         distributed.initialize(f"127.0.0.1:{port}", processes, process_id)
     from camrl_jax.train import Trainer
 
-    for algo in ("sac", "mtsac"):
+    for algo in ALGOS_ACROSS_PROCESSES:
         cfg = config(algo, out=str(Path(out) / algo), epochs=2)
         env = FakeTaskEnv(num_tasks=T, tasks=distributed.process_task_slice(T))
         trainer = Trainer(cfg, env)

@@ -17,6 +17,7 @@ import jax
 import numpy as np
 import pytest
 from conftest import FakeTaskEnv, tiny_train_config
+from multidevice import ALGOS_ACROSS_PROCESSES
 
 from camrl_jax import distributed
 from camrl_jax.config import ConfigError
@@ -44,8 +45,9 @@ def _run(args, devices=None, timeout=300) -> subprocess.CompletedProcess:
 
 
 def test_sharded_over_four_devices_equals_unsharded():
-    """sac, mtsac and camrl (a parallel and a curriculum epoch) over 4 devices equal 1 device;
-    T=4 over 3 devices is refused; a NaN reward is named with its task when sharded."""
+    """Distral (split and replicated leaves) and CAMRL (a parallel and a curriculum epoch) over
+    4 devices equal 1 device; T=4 over 3 devices is refused; a NaN reward is named with its
+    task when sharded."""
     result = _run(["sharded"], devices=4)
     assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-4000:]
 
@@ -63,8 +65,8 @@ def _records(path: Path) -> list[dict]:
 
 def test_two_processes_train_the_same_parameters_as_one(tmp_path):
     """2 processes on 127.0.0.1 (gloo), each stepping 2 of the 4 tasks, train exactly the
-    parameters, metrics and evaluations of one process over 2 devices (sac and mtsac, whose
-    shared network's gradient is reduced across the processes); process 0 alone writes."""
+    parameters, metrics and evaluations of one process over 2 devices (Distral: per-task
+    learners split, the shared `pi_0` reduced across the processes); process 0 alone writes."""
     one, two = tmp_path / "one", tmp_path / "two"
     port = _free_port()
     pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -82,7 +84,7 @@ def test_two_processes_train_the_same_parameters_as_one(tmp_path):
     assert reference.returncode == 0, reference.stderr[-4000:]
     for w, (out, err) in zip(workers, outputs):
         assert w.returncode == 0 and out.strip().endswith("ok"), err[-4000:]
-    for algo in ("sac", "mtsac"):
+    for algo in ALGOS_ACROSS_PROCESSES:
         a, b = np.load(one / f"{algo}.npz"), np.load(two / f"{algo}.npz")
         assert a.files == b.files and len(a.files) > 10
         for name in a.files:
