@@ -551,11 +551,13 @@ class Trainer:
         self.stats.running[:] = np.asarray(host["running_return"])[self.local]
         self.stats.succeeded[:] = np.asarray(host["running_success"])[self.local]
         if host["env"] is None:
-            print(
-                f"warning: {type(self.env).__name__} cannot save its state; the resumed run "
-                "restarts every episode",
-                file=sys.stderr,
+            why = (
+                "a multi-process run keeps no env states"
+                if self.processes > 1
+                else f"{type(self.env).__name__} cannot save its state"
             )
+            if distributed.is_main():
+                print(f"warning: {why}; the resumed run restarts every episode", file=sys.stderr)
             self.obs = self.env.reset()
             self.stats.discard_running()
         else:

@@ -148,7 +148,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     processes = launch[1] if launch else 1
-    use_all_cpu_cores(args.devices // processes if args.devices else None)
+    # (a bad --devices is refused with the rest of the config below)
+    use_all_cpu_cores(max(args.devices // processes, 1) if args.devices else None)
     if launch:
         distributed.initialize(*launch)
     from camrl_jax.checkpoint import CheckpointError, CheckpointMismatchError

@@ -30,6 +30,9 @@ import run  # noqa: E402
         (["--tasks", "mt3", "--curriculum", "mrcl"], ["'mrcl'", "'none'"]),
         (["--resume"], ["--resume", "no run directory", "to resume"]),
         (["--ckpt-every", "-1"], ["ckpt_every=-1"]),
+        (["--devices", "-2"], ["devices=-2"]),
+        (["--coordinator", "10.0.0.1:1234"], ["--num-processes", "--process-id", "None"]),
+        (["--num-processes", "2", "--process-id", "2", "--coordinator", "h:1"], ["0..1"]),
     ],
 )
 def test_bad_input_is_one_line_with_exit_code_2(argv, expected, capsys, tmp_path):
