@@ -4,6 +4,10 @@ Parallel mode (SPEC section 2) trains every task together: each chunk of `update
 steps per task is inserted into the replay buffer in one call, then `update_every *
 updates_per_step` updates of the run's `Agent` (`camrl_jax.agents`) run in one jitted call.
 
+With `ALGO=sac` that is the paper's "Single SAC" row: T independent vmapped SAC agents, no term
+couples tasks; the off-policy baselines (`mtsac`, `mhsac`, `pcgrad`, `distral`, `softmodule`,
+`yolor`) are other agents in the same loop. `ALGO=ac` is on-policy (`camrl_jax.on_policy`).
+
 Acting overlaps learning (`cfg.overlap`, on by default): the update call is dispatched
 asynchronously and the next chunk's env steps act, on the acting device
 (`camrl_jax.sharding.acting_device`), with a copy of the policy taken just before that update.
@@ -15,9 +19,6 @@ newest parameters and waits for each update.
 With several processes (`camrl_jax.distributed`) each process builds and steps the
 environments of its own block of tasks (`self.local`); per-task host values are gathered, and
 process 0 writes the run directory.
-With `ALGO=sac` that is the paper's "Single SAC" row: T independent vmapped SAC agents, no term
-couples tasks; the off-policy baselines (`mtsac`, `mhsac`, `pcgrad`, `distral`, `softmodule`,
-`yolor`) are other agents in the same loop. `ALGO=ac` is on-policy (`camrl_jax.on_policy`).
 """
 
 from __future__ import annotations
@@ -205,7 +206,7 @@ class Trainer:
         if self.processes == 1:
             return (), slice(None)
         suite = _suite(self.cfg)
-        if self.cfg.algo in ("camrl", "ac") or suite not in MULTI_PROCESS_SUITES:
+        if self.cfg.algo not in MULTI_PROCESS_ALGOS or suite not in MULTI_PROCESS_SUITES:
             raise ConfigError(
                 f"a multi-process run supports the algorithms {', '.join(MULTI_PROCESS_ALGOS)} on "
                 f"the suites {', '.join(MULTI_PROCESS_SUITES)}; got algo {self.cfg.algo!r} on "
@@ -571,6 +572,8 @@ class Trainer:
             "replay_capacity_per_task": self.capacity,
             "replay_bytes": self.replay_bytes,
             "devices": [str(d) for d in self.mesh.devices.flat],
+            "acting_device": str(self._acting_device or "the task mesh"),
+            "processes": self.processes,
             "jax_version": jax.__version__,
         }
 

@@ -61,6 +61,7 @@ def make_env(
         )
     env = _build(suite_name, task_set.suite, seed, vector_strategy, curriculum, tasks)
     env.all_task_names = task_set.tasks if tasks is not None else tuple(env.task_names)
+    env.first_task_index = range(len(task_set.tasks))[tasks or slice(None)].start
     return env
 
 

@@ -17,12 +17,12 @@ Crashed envs are restarted. When task ``t``'s env fails in `step`, `step_task`, 
 exception from the in-process env in sync mode), that env alone is rebuilt from its constructor
 ``vector_env.env_fns[t]`` (async: a new worker process plumbed like the AsyncVectorEnv
 constructor's: a new pipe, the same shared observation memory and error queue) and reset with
-seed `restart_seed(seed, t, n)` at its n-th restart. For that task a step returns ``obs`` = the
-fresh reset observation, ``next_obs`` = its last observation, reward 0, terminated False,
-truncated True, success 0; the other tasks' results of the same call are kept (they are not
-stepped again). After `GymVectorTaskEnv.max_worker_restarts` restarts of a task in a row (no
-successful step of it between) its next failure raises RuntimeError naming the task. Every
-restart is printed to stderr (with the traceback where there is one) and returned once by
+seed `restart_seed(seed, first_task_index + t, n)` at its n-th restart. For that task a step
+returns ``obs`` = the fresh reset observation, ``next_obs`` = its last observation, reward 0,
+terminated False, truncated True, success 0; the other tasks' results of the same call are kept
+(they are not stepped again). After `GymVectorTaskEnv.max_worker_restarts` restarts of a task in
+a row (no successful step of it between) its next failure raises RuntimeError naming the task.
+Every restart is printed to stderr (with the traceback where there is one) and returned once by
 `GymVectorTaskEnv.pop_worker_restarts`. `get_state` / `set_state` do not restart workers.
 """
 
@@ -162,6 +162,9 @@ class GymVectorTaskEnv(TaskEnv):
     max_worker_restarts: int = 3
     """A task's env is restarted at most this many times in a row (with no successful step of
     that task between); its next failure raises RuntimeError. 0: the first failure raises."""
+
+    first_task_index: int = 0
+    """The task set index of task 0 (`make_env(..., tasks=)` builds a block of a set)."""
 
     def __init__(
         self,
@@ -493,7 +496,8 @@ class GymVectorTaskEnv(TaskEnv):
                     f"{failure.cause}\n{failure.trace}"
                 )
             self._restart_counts[t] += 1
-            seed = restart_seed(self.seed, t, int(self._restart_counts[t]))
+            task = self.first_task_index + t  # its index in the whole task set
+            seed = restart_seed(self.seed, task, int(self._restart_counts[t]))
             self._record_restart(t, command, failure, seed)
             try:
                 return self._rebuild(t, seed)
