@@ -10,10 +10,14 @@ contiguous block of tasks.
 
 On a CPU-only machine XLA exposes one device; `use_all_cpu_cores` (called by the entry points
 before JAX starts) asks it for one single-threaded host device per core, so each core runs its
-own shard of the task axis (at these network sizes that beats XLA's intra-op threading), plus one
-more, the acting device: policies act there while the learner devices run an update
-(`TrainConfig.overlap`). A CPU device runs one program at a time, so acting on a learner device
-would wait for the update to finish. On a GPU the acting device is the host CPU.
+own shard of the task axis (at these network sizes that beats XLA's intra-op threading).
+
+The acting device is where policies act while the learner devices run an update
+(`TrainConfig.overlap`): next to an accelerator, the host CPU. A CPU device runs one program at
+a time, so on a CPU-only machine acting on a learner device waits for the update;
+`use_all_cpu_cores(acting_device=True)` adds one more host device for acting. It is off by
+default: on the 2-core machines here the extra device slowed the updates by about 30%, more
+than the overlap gained (README, Measured).
 """
 
 from __future__ import annotations
@@ -31,9 +35,9 @@ _SINGLE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_thread
 _reserved_acting_device = False  # whether `use_all_cpu_cores` added a host device for acting
 
 
-def use_all_cpu_cores(num_devices: int | None = None) -> None:
+def use_all_cpu_cores(num_devices: int | None = None, acting_device: bool = False) -> None:
     """Ask for `num_devices` (default: one per usable core) single-threaded host devices for the
-    task mesh, and one more for acting.
+    task mesh, and with `acting_device` one more for acting.
 
     Takes effect only before JAX initialises its backend (later it changes nothing). Leaves
     alone a device count or thread setting the user chose (`XLA_FLAGS`, `JAX_NUM_CPU_DEVICES`):
@@ -45,10 +49,10 @@ def use_all_cpu_cores(num_devices: int | None = None) -> None:
         return
     try:
         learners = num_devices or len(os.sched_getaffinity(0))
-        jax.config.update("jax_num_cpu_devices", learners + 1)
+        jax.config.update("jax_num_cpu_devices", learners + int(acting_device))
     except RuntimeError:  # JAX already started in this process (e.g. under pytest): keep it
         return
-    _reserved_acting_device = True
+    _reserved_acting_device = acting_device
     if "intra_op_parallelism_threads" not in flags:
         os.environ["XLA_FLAGS"] = f"{flags} {_SINGLE_THREAD}".strip()
 

@@ -141,7 +141,7 @@ def bench_update(args) -> dict:
     if unknown:
         raise SystemExit(f"error: unknown --algo {unknown}; valid: {', '.join(UPDATE_ALGOS)}, all")
     t = args.tasks
-    mesh = task_mesh(t, args.devices)
+    mesh = task_mesh(t, args.devices or 0)
     rates = {}
     for algo in algos:
         run, per_call = _update_runner(algo, args, mesh)
@@ -436,6 +436,9 @@ def main(argv=None) -> int:
     t.add_argument("--seconds", type=float, default=30.0)
     t.add_argument("--prefill", type=int, default=1000)
     t.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
+    t.add_argument(
+        "--cpu-acting-device", action="store_true", help="one more host device for acting"
+    )
     b = sub.add_parser("brax", help="on-device Brax epoch vs the host-driven trainer")
     b.add_argument("--tasks", default="cheetah-vel")
     b.add_argument("--steps", type=int, default=500, help="env steps per task per epoch")
@@ -443,7 +446,7 @@ def main(argv=None) -> int:
     b.add_argument("--prefill", type=int, default=1000)
     b.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
     args = p.parse_args(argv)
-    use_all_cpu_cores(args.devices)
+    use_all_cpu_cores(args.devices, getattr(args, "cpu_acting_device", False))
     benches = {"update": bench_update, "camrl": bench_camrl, "train": bench_train}
     run = {**benches, "brax": bench_brax}[args.bench]
     result = run(args)

@@ -86,6 +86,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="act with the newest parameters and wait for each update (default: act with the "
         "previous update's while the next one runs)",
     )
+    p.add_argument(
+        "--cpu-acting-device",
+        action="store_true",
+        help="CPU-only machines: keep one more host device for acting, so that acting overlaps "
+        "the updates (off by default: on 2 cores it slowed the updates more than it gained)",
+    )
     multi = p.add_argument_group(
         "multi-process runs (or CAMRL_COORDINATOR, CAMRL_NUM_PROCESSES, CAMRL_PROCESS_ID)"
     )
@@ -149,7 +155,9 @@ def main(argv=None) -> int:
         return 2
     processes = launch[1] if launch else 1
     # (a bad --devices is refused with the rest of the config below)
-    use_all_cpu_cores(max(args.devices // processes, 1) if args.devices else None)
+    use_all_cpu_cores(
+        max(args.devices // processes, 1) if args.devices else None, args.cpu_acting_device
+    )
     if launch:
         distributed.initialize(*launch)
     from camrl_jax.checkpoint import CheckpointError, CheckpointMismatchError
