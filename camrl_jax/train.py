@@ -36,7 +36,7 @@ import numpy as np
 
 from camrl_jax import distributed
 from camrl_jax import replay as rb
-from camrl_jax.agents import make_agent
+from camrl_jax.agents import SHARED_NETWORK_ALGOS, make_agent
 from camrl_jax.checkpoint import (
     Checkpointer,
     abstract,
@@ -172,7 +172,7 @@ class Trainer:
                 f"but its env holds {tuple(env.task_names)}"
             )
         self.num_tasks = num_tasks = len(self.task_names)
-        self.mesh = task_mesh(num_tasks, cfg.devices)
+        self.mesh = task_mesh(num_tasks, cfg.devices or self._default_devices())
         if local_task_slice(self.mesh, num_tasks) != self.local:
             raise ConfigError(
                 f"this process's devices hold tasks {local_task_slice(self.mesh, num_tasks)}, "
@@ -214,6 +214,14 @@ class Trainer:
             )
         names = tuple(getattr(env, "all_task_names", ())) or TASK_SETS[self.cfg.tasks.lower()].tasks
         return names, distributed.process_task_slice(len(names))
+
+    def _default_devices(self) -> int:
+        """The device count of `devices=0`: 0 (the most that divide T), except 1 for the
+        shared-network algorithms in a one-process CPU run. Their replicated update all-reduces
+        its gradients at every step, and between host devices that costs more than splitting
+        the batch gains (T=10: MT-SAC 486 task-updates/s on 2 host devices, 1235 on one)."""
+        shared = self.cfg.algo in SHARED_NETWORK_ALGOS
+        return 1 if shared and self.processes == 1 and jax.default_backend() == "cpu" else 0
 
     def _gather(self, rows) -> np.ndarray:
         """Every process's rows `[T_local, ...]` of a per-task host array, as `[T, ...]`."""

@@ -74,6 +74,10 @@ def sharded() -> None:
             np.testing.assert_allclose(r4["critic_loss"], r1["critic_loss"], rtol=1e-3)
         if algo == "camrl":
             assert [r["mode"] for r in rec4] == ["parallel", "curriculum"]
+    # The default device count: all 4 for stacked agents, 1 for a shared network on the CPU.
+    for algo, devices in (("sac", 4), ("mtsac", 1)):
+        trainer = make_trainer(config(algo), FakeTaskEnv(num_tasks=T))
+        assert trainer.mesh.devices.size == devices, (algo, trainer.mesh)
     try:
         make_trainer(config("sac", devices=3), FakeTaskEnv(num_tasks=T))
     except ConfigError as e:

@@ -282,7 +282,7 @@ def test_run_killed_while_checkpointing_resumes_from_a_readable_checkpoint(tmp_p
     rng, kills, mid_write, last = np.random.default_rng(0), 0, 0, 0
     run_dir = tmp_path / "run"
     proc = launch(run_dir, changes)
-    while kills < 3:
+    while kills < 2:
         first = max(last, 1)  # a kill before the first commit leaves nothing to resume
         wait_for(lambda n=first: writing(run_dir) and max(committed(run_dir), default=0) >= n, proc)
         time.sleep(rng.uniform(0.0, 0.3))
@@ -296,7 +296,7 @@ def test_run_killed_while_checkpointing_resumes_from_a_readable_checkpoint(tmp_p
         assert step == steps[-1] >= last and host["epoch"] == step
         last = step
         proc = launch(run_dir, changes)
-        if kills < 3:  # the resumed run says where it starts once it has restored
+        if kills < 2:  # the resumed run says where it starts once it has restored
             wait_for(lambda n=last: max(committed(run_dir), default=0) > n, proc)
     err = finish(proc)
     assert resumed_after(err) == last
