@@ -18,17 +18,22 @@ CKPT_EVERY ?=
 RESUME ?=
 DEVICES ?=
 OVERLAP ?=
+EVAL_EPISODES ?=
+FINAL_EVAL_EPISODES ?=
 # make compare options
 ALGOS ?= camrl,sac
 SEEDS ?= 1
 PRESETS ?=
 DISTRAL_GRID ?=
+BASELINE ?=
 # make figures: one or more run directories (seeds of one configuration)
 RUN ?=
 
 COMMON_ARGS = --tasks $(TASKS) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(OUT),--out $(OUT)) \
 	$(if $(ENVS),--envs $(ENVS)) $(if $(PRESET),--preset $(PRESET)) $(if $(PRIOR),--prior $(PRIOR)) \
-	$(if $(CURRICULUM),--curriculum $(CURRICULUM))
+	$(if $(CURRICULUM),--curriculum $(CURRICULUM)) \
+	$(if $(EVAL_EPISODES),--eval-episodes $(EVAL_EPISODES)) \
+	$(if $(FINAL_EVAL_EPISODES),--final-eval-episodes $(FINAL_EVAL_EPISODES))
 EXPERIMENT_ARGS = $(COMMON_ARGS) --algo $(ALGO) $(if $(SEED),--seed $(SEED)) \
 	$(if $(filter-out 1,$(SEEDS)),--seeds $(SEEDS)) $(if $(CKPT_EVERY),--ckpt-every $(CKPT_EVERY)) \
 	$(if $(filter 1,$(RESUME)),--resume) $(if $(DEVICES),--devices $(DEVICES)) \
@@ -58,7 +63,8 @@ experiment: setup
 
 compare: setup
 	$(PY) experiments/compare.py $(COMMON_ARGS) --algos $(ALGOS) --seeds $(SEEDS) \
-		$(if $(PRESETS),--presets $(PRESETS)) $(if $(filter 1,$(DISTRAL_GRID)),--distral-grid)
+		$(if $(PRESETS),--presets $(PRESETS)) $(if $(filter 1,$(DISTRAL_GRID)),--distral-grid) \
+		$(if $(BASELINE),--baseline $(BASELINE))
 
 figures: setup
 	$(PY) experiments/figures.py $(RUN)

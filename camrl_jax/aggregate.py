@@ -1,21 +1,23 @@
-"""Statistics over seeds and the results-table model (pure numpy).
+"""Statistics over seeds, rliable's aggregates, and the results-table model.
 
-`mean_se` and `iqm` reduce the seed axis (axis 0); `summarize_over_tasks` gives the summary rows
-of a table (the mean over tasks of each seed, then its mean, standard error and IQM over seeds);
-`Table` holds one metric's `mean [R, C]` and `se [R, C]` (rows = tasks, columns = algorithms or
-presets) and writes it as Markdown, CSV or booktabs LaTeX with the best of each row in bold.
-NaN marks a missing value throughout: a seed without a value is left out of that entry.
+`mean_se` reduces the seed axis (axis 0) of per-task values; `summarize_over_tasks` gives a
+table's "mean" row (the mean over tasks of each seed, then its mean and standard error over
+seeds). Across runs (SPEC section 12) every aggregate comes from rliable (Agarwal et al. 2021)
+over the `runs x tasks` score matrix: `interval_estimates` (IQM, mean, median, optimality gap,
+each with a 95% stratified-bootstrap CI), `probability_of_improvement` against a baseline and
+`performance_profiles`; `paired_difference` compares two algorithms seed by seed;
+`compare_columns` gathers all of them for a results table (`camrl_jax.table` renders it).
+In `mean_se` NaN marks a missing value: a seed without a value is left out of that entry.
 """
 
 from __future__ import annotations
 
-import csv
-import io
-import math
-from collections.abc import Sequence
-from dataclasses import dataclass
+import warnings
+from typing import NamedTuple
 
 import numpy as np
+import rliable.library as rly
+import rliable.metrics as rl_metrics
 
 
 def _seed_axis(values) -> np.ndarray:
@@ -43,217 +45,184 @@ def mean_se(values) -> tuple[np.ndarray, np.ndarray]:
     return mean[()], se[()]
 
 
-def iqm(values) -> float | np.ndarray:
-    """Interquartile mean over seeds: `values [S] -> float` (or `[S, ...] -> [...]`).
-
-    The convention of Agarwal et al. 2021 (rliable), i.e. `scipy.stats.trim_mean(x, 0.25)`:
-    sort the n values, drop floor(n / 4) from each end and average the rest (n = 4, 5: drop 1
-    each side; n = 8: drop 2; n <= 3: nothing is dropped, the plain mean). NaN values are left
-    out first (n counts the others); NaN when no value is left.
-    """
-    x = _seed_axis(values)
-    if x.ndim > 1:
-        return np.apply_along_axis(iqm, 0, x)
-    x = np.sort(x[~np.isnan(x)])
-    cut = len(x) // 4
-    return float(x[cut : len(x) - cut].mean()) if len(x) else math.nan
-
-
-def summarize_over_tasks(values) -> tuple[float, float, float]:
-    """`values [S, T] -> (mean, se, iqm)` of the per-seed mean over tasks `[S]`.
+def summarize_over_tasks(values) -> tuple[float, float]:
+    """`values [S, T] -> (mean, se)` over seeds of the per-seed mean over tasks `[S]`.
 
     A seed missing any task's value (NaN) has no mean over tasks and is left out, so every
-    seed that counts averages the same tasks. Used for the tables' summary rows (the mean
-    return over tasks; the mean success rate over tasks and its IQM over seeds).
+    seed that counts averages the same tasks. Used for the tables' "mean" rows.
     """
     x = np.asarray(values, dtype=float)
     if x.ndim != 2 or x.shape[0] == 0:
         raise ValueError(f"expected values [S, T] with at least one seed; got shape {x.shape}")
-    per_seed = x.mean(axis=1)
-    mean, se = mean_se(per_seed)
-    return float(mean), float(se), iqm(per_seed)
+    mean, se = mean_se(x.mean(axis=1))
+    return float(mean), float(se)
 
 
-_LATEX_SPECIAL = {
-    "\\": r"\textbackslash{}",
-    "&": r"\&",
-    "%": r"\%",
-    "$": r"\$",
-    "#": r"\#",
-    "_": r"\_",
-    "{": r"\{",
-    "}": r"\}",
-    "~": r"\textasciitilde{}",
-    "^": r"\textasciicircum{}",
+# --- rliable aggregates (SPEC section 12) ------------------------------------------------------
+AGGREGATES = {
+    "IQM": rl_metrics.aggregate_iqm,
+    "mean": rl_metrics.aggregate_mean,
+    "median": rl_metrics.aggregate_median,
+    "optimality gap": rl_metrics.aggregate_optimality_gap,
 }
+"""rliable's aggregates of a `runs x tasks` score matrix, in table order. The optimality gap
+(`1 - mean(min(score, 1))`, lower is better) needs scores normalised to [0, 1] (success rates)."""
+
+BOOTSTRAP_REPS = 10_000  # stratified-bootstrap replications of every confidence interval
 
 
-def latex_escape(text: str) -> str:
-    """`text` with LaTeX's special characters (`\\ & % $ # _ { } ~ ^`) escaped."""
-    return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in str(text))
+class Estimate(NamedTuple):
+    """A point estimate and its 95% confidence interval `[low, high]`."""
+
+    point: float
+    low: float
+    high: float
 
 
-@dataclass(frozen=True, eq=False)
-class Table:
-    """One metric as a table: `mean [R, C]` and `se [R, C]` of `rows` x `columns`.
+def _score_matrix(name: str, scores) -> np.ndarray:
+    x = np.asarray(scores, dtype=float)
+    if x.ndim != 2 or 0 in x.shape:
+        raise ValueError(f"scores of {name!r} have shape {x.shape}; expected [runs, tasks]")
+    if not np.isfinite(x).all():
+        raise ValueError(f"scores of {name!r} hold NaN or inf: every run needs every task's score")
+    return x
 
-    A NaN mean is shown as "n/a", a NaN se is not shown (e.g. an IQM row). The last
-    `summary_rows` rows (mean over tasks, IQM) are set off by a rule in LaTeX. `name` is the
-    metric ("return", "success"): the first CSV column and the LaTeX label `tab:<name>`.
-    """
 
-    rows: tuple[str, ...]
-    columns: tuple[str, ...]
-    mean: np.ndarray
-    se: np.ndarray
-    higher_is_better: bool = True
-    digits: int = 2
-    name: str = "value"
-    caption: str = ""
-    summary_rows: int = 0
+def _bootstrap(score_dict: dict, func, reps: int, seed: int) -> dict[str, list[Estimate]]:
+    """`rliable.library.get_interval_estimates` (percentile, 95%) with a fixed seed: one
+    `Estimate` per output of `func` for each key. rliable's stratified resampling draws from
+    numpy's global generator (not from `random_state`), so that is seeded here and given back
+    its previous state afterwards."""
+    saved = np.random.get_state()
+    try:
+        np.random.seed(seed)
+        with warnings.catch_warnings():  # arch's notice that RandomState is deprecated
+            warnings.simplefilter("ignore", FutureWarning)
+            points, intervals = rly.get_interval_estimates(
+                score_dict, func, reps=reps, random_state=np.random.RandomState(seed)
+            )
+    finally:
+        np.random.set_state(saved)
+    return {
+        key: [
+            Estimate(float(p), float(lo), float(hi))
+            for p, lo, hi in zip(np.atleast_1d(points[key]), *np.atleast_2d(intervals[key]))
+        ]
+        for key in score_dict
+    }
 
-    def __post_init__(self):
-        rows, columns = tuple(map(str, self.rows)), tuple(map(str, self.columns))
-        shape = (len(rows), len(columns))
-        for field in ("mean", "se"):
-            value = np.asarray(getattr(self, field), dtype=float)
-            if value.shape != shape:
-                raise ValueError(
-                    f"Table {field} has shape {value.shape}; expected [R, C] = {list(shape)} "
-                    f"for {len(rows)} rows and {len(columns)} columns"
+
+def interval_estimates(
+    scores: dict, gap: bool = True, reps: int = BOOTSTRAP_REPS, seed: int = 0
+) -> dict[str, dict[str, Estimate]]:
+    """`scores[algo] = [R, T]` -> `{algo: {aggregate: Estimate}}` for the `AGGREGATES` (the
+    optimality gap only with `gap`, i.e. for scores in [0, 1]), each with its 95%
+    stratified-bootstrap CI (runs resampled within each task; rliable). R may differ between
+    algorithms."""
+    names = [k for k in AGGREGATES if gap or k != "optimality gap"]
+    func = lambda x: np.array([AGGREGATES[k](x) for k in names])
+    matrices = {algo: _score_matrix(algo, x) for algo, x in scores.items()}
+    return {
+        algo: dict(zip(names, estimates))
+        for algo, estimates in _bootstrap(matrices, func, reps, seed).items()
+    }
+
+
+def probability_of_improvement(
+    scores: dict, baseline: str, reps: int = BOOTSTRAP_REPS, seed: int = 0
+) -> dict[str, Estimate]:
+    """`P(X > baseline)` for every other algorithm X (rliable: the Mann-Whitney probability
+    that a run of X beats a run of the baseline on a task, averaged over tasks), with its 95%
+    bootstrap CI (both algorithms' runs resampled independently within each task)."""
+    if baseline not in scores:
+        raise ValueError(f"baseline {baseline!r} is not among {', '.join(scores)}")
+    y = _score_matrix(baseline, scores[baseline])
+    pairs = {algo: (_score_matrix(algo, x), y) for algo, x in scores.items() if algo != baseline}
+    for algo, (x, _) in pairs.items():
+        if x.shape[1] != y.shape[1]:
+            raise ValueError(f"{algo!r} has {x.shape[1]} tasks, {baseline!r} {y.shape[1]}")
+    func = lambda x, y: np.array([rl_metrics.probability_of_improvement(x, y)])
+    return {algo: e[0] for algo, e in _bootstrap(pairs, func, reps, seed).items()}
+
+
+def paired_difference(x, y, reps: int = BOOTSTRAP_REPS, seed: int = 0) -> Estimate:
+    """`x, y [S, T]` of two algorithms with paired seeds (row s of both used seed s) -> the
+    mean over seeds of the difference of the per-seed task means, `mean_s(x_s. - y_s.)`, with
+    a 95% percentile-bootstrap CI over the seeds (rliable's bootstrap of an `[S, 1]` matrix)."""
+    x, y = _score_matrix("x", x), _score_matrix("y", y)
+    if x.shape != y.shape:
+        raise ValueError(f"paired scores must have the same [seeds, tasks]: {x.shape}, {y.shape}")
+    diff = (x.mean(axis=1) - y.mean(axis=1))[:, None]
+    return _bootstrap({"d": diff}, lambda d: np.array([d.mean()]), reps, seed)["d"][0]
+
+
+def mean_curve(values, reps: int = 2000, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """`values [S, E]` (per seed, e.g. the mean over tasks at each of E evaluations) ->
+    `(mean [E], low [E], high [E])`: the mean over seeds with a 95% percentile-bootstrap band
+    over seeds (rliable's bootstrap of an `[S, 1, E]` matrix; zero width for one seed)."""
+    x = np.asarray(values, dtype=float)
+    if x.ndim != 2 or 0 in x.shape or not np.isfinite(x).all():
+        raise ValueError(f"expected finite values [seeds, points]; got shape {x.shape}")
+    estimates = _bootstrap({"c": x[:, None, :]}, lambda v: v.mean(axis=(0, 1)), reps, seed)["c"]
+    return tuple(np.array([getattr(e, f) for e in estimates]) for f in Estimate._fields)
+
+
+def performance_profiles(
+    scores: dict, taus, reps: int = 2000, seed: int = 0
+) -> dict[str, list[Estimate]]:
+    """`scores[algo] = [R, T]` -> `{algo: [K] Estimate}`: the fraction of the `runs x tasks`
+    scores above each threshold `taus [K]` (rliable's score distributions, the performance
+    profile), with 95% stratified-bootstrap bands."""
+    taus = np.asarray(taus, float)
+    matrices = {algo: _score_matrix(algo, x) for algo, x in scores.items()}
+    return _bootstrap(matrices, lambda x: rly.score_distributions(x, taus), reps, seed)
+
+
+class Comparison(NamedTuple):
+    """What a results table reports across runs (SPEC section 12), per column (algorithm or
+    preset): rliable's `estimates` of the `score` matrix and, against `baseline`, the
+    probability of `improvement` and the `paired` differences on the seeds in `paired_seeds`."""
+
+    score: str  # "success" or "return": the matrix of the aggregates
+    estimates: dict  # {column: {aggregate: Estimate}}
+    baseline: str  # "" = no baseline
+    improvement: dict  # {column: Estimate} of P(column > baseline)
+    paired: dict  # {column: {"success" | "return": Estimate}} of column - baseline
+    paired_seeds: dict  # {column: [seed]}: the seeds both columns have
+    reps: int
+
+
+def compare_columns(
+    values: dict, seeds: dict, score: str, baseline: str = "", reps: int = BOOTSTRAP_REPS
+) -> Comparison:
+    """`values[column] = {"success": [S, T], "return": [S, T]}` with row `i` from seed
+    `seeds[column][i]` -> `Comparison`. `score` "success" gives the four `AGGREGATES` and paired
+    differences of success and return; "return" gives no optimality gap and paired returns.
+    Paired differences use the seeds the column shares with the baseline, in seed order."""
+    if baseline and baseline not in values:
+        raise ValueError(f"baseline {baseline!r} is not among the columns {', '.join(values)}")
+    matrices = {column: v[score] for column, v in values.items()}
+    estimates = interval_estimates(matrices, gap=score == "success", reps=reps)
+    improvement, paired, paired_seeds = {}, {}, {}
+    if baseline:
+        improvement = probability_of_improvement(matrices, baseline, reps=reps)
+        metrics = ("success", "return") if score == "success" else ("return",)
+        for column in values:
+            if column == baseline:
+                continue
+            common = sorted(set(seeds[column]) & set(seeds[baseline]))
+            paired_seeds[column] = common
+            paired[column] = {
+                m: paired_difference(
+                    _rows_of(values[column][m], seeds[column], common),
+                    _rows_of(values[baseline][m], seeds[baseline], common),
+                    reps=reps,
                 )
-            object.__setattr__(self, field, value)
-        if not 0 <= self.summary_rows <= len(rows):
-            raise ValueError(f"invalid summary_rows={self.summary_rows}; it must lie in [0, R]")
-        object.__setattr__(self, "rows", rows)
-        object.__setattr__(self, "columns", columns)
-
-    def _shown(self, value: float) -> str:
-        return "n/a" if not math.isfinite(value) else f"{value:.{self.digits}f}"
-
-    def best_per_row(self) -> np.ndarray:
-        """`[R, C]` bool: the best mean of each row as shown (rounded to `digits`).
-
-        Ties at the shown precision are all marked, except a row where every column shows the
-        same value (nothing is best there); NaN and inf are never marked; a table with fewer
-        than two columns marks nothing (there is nothing to compare).
-        """
-        rounded = [float(self._shown(m)) if math.isfinite(m) else np.nan for m in self.mean.flat]
-        score = np.reshape(rounded, self.mean.shape) * (1 if self.higher_is_better else -1)
-        valid = np.isfinite(score)
-        if len(self.columns) < 2:
-            return np.zeros(score.shape, bool)
-        top = np.where(valid, score, -np.inf).max(axis=1, keepdims=True, initial=-np.inf)
-        best = valid & (score == top)
-        return best & ~best.all(axis=1, keepdims=True)
-
-    def _cells(self, render) -> list[list[str]]:
-        """`render(mean_text, se_text or "", is_best)` for every cell, `[R][C]`."""
-        best = self.best_per_row()
-        return [
-            [
-                render(self._shown(m), "" if np.isnan(s) else self._shown(s), b)
-                for m, s, b in zip(self.mean[r], self.se[r], best[r])
-            ]
-            for r in range(len(self.rows))
-        ]
-
-    def to_markdown(self) -> str:
-        """The caption (if any), then a Markdown table; best cells as `**mean (se)**`."""
-
-        def cell(m, s, best):
-            text = f"{m} ({s})" if s else m
-            return f"**{text}**" if best else text
-
-        esc = lambda t: t.replace("|", r"\|")
-        lines = [self.caption, ""] if self.caption else []
-        lines += [
-            "| task | " + " | ".join(map(esc, self.columns)) + " |",
-            "|---" + "|---:" * len(self.columns) + "|",
-        ]
-        for name, line in zip(self.rows, self._cells(cell)):
-            lines.append(f"| {esc(name)} | " + " | ".join(line) + " |")
-        return "\n".join(lines) + "\n"
-
-    def to_latex(self, label: str | None = None) -> str:
-        """A booktabs `table*` in the paper's style: `mean (se)` cells, the best mean in
-        `\\textbf{}`, names and caption escaped; `label` defaults to `tab:<name>`."""
-
-        def cell(m, s, best):
-            m = rf"\textbf{{{m}}}" if best else m
-            return f"{m} ({s})" if s else m
-
-        body = [
-            " & ".join([latex_escape(name), *line]) + r" \\"
-            for name, line in zip(self.rows, self._cells(cell))
-        ]
-        if 0 < self.summary_rows < len(body):
-            body.insert(len(body) - self.summary_rows, r"\midrule")
-        return "\n".join(
-            [
-                r"\begin{table*}",
-                r"\centering",
-                r"\scriptsize",
-                rf"\caption{{{latex_escape(self.caption)}}}",
-                rf"\label{{{label or 'tab:' + self.name}}}",
-                r"\begin{tabular}{l" + "c" * len(self.columns) + "}",
-                r"\toprule",
-                " & ".join(["", *map(latex_escape, self.columns)]) + r" \\",
-                r"\midrule",
-                *body,
-                r"\bottomrule",
-                r"\end{tabular}",
-                r"\end{table*}",
-                "",
-            ]
-        )
-
-    def to_csv(self) -> str:
-        """CSV text `metric,task,<c>,<c>_se,...`, one line per row; see `tables_to_csv`."""
-        return tables_to_csv([self])
+                for m in (metrics if common else ())
+            }
+    return Comparison(score, estimates, baseline, improvement, paired, paired_seeds, reps)
 
 
-def _number(value: float) -> str:
-    return "" if np.isnan(value) else repr(float(value))
-
-
-def tables_to_csv(tables: Sequence[Table]) -> str:
-    """Tables with the same columns as one CSV: header `metric,task,<c>,<c>_se,...`, then one
-    line per row, `metric` = the table's `name`. Numbers are written exactly (shortest repr),
-    a NaN as an empty cell, so `tables_from_csv` gives the numbers back."""
-    columns = tables[0].columns
-    for t in tables:
-        if t.columns != columns:
-            raise ValueError(f"tables with columns {list(t.columns)} and {list(columns)} differ")
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["metric", "task", *(x for c in columns for x in (c, f"{c}_se"))])
-    for t in tables:
-        for r, row in enumerate(t.rows):
-            pairs = zip(t.mean[r], t.se[r])
-            writer.writerow([t.name, row, *(_number(x) for p in pairs for x in p)])
-    return out.getvalue()
-
-
-def tables_from_csv(text: str) -> list[Table]:
-    """Read `tables_to_csv`'s text back: one `Table` per metric, in order (names, rows, columns,
-    mean and se; the formatting fields take their defaults)."""
-    lines = list(csv.reader(io.StringIO(text)))
-    header = lines[0] if lines else []
-    columns = header[2::2]
-    if header[:2] != ["metric", "task"] or header[3::2] != [f"{c}_se" for c in columns]:
-        raise ValueError(f"not a results CSV: header {header}; expected metric,task,<c>,<c>_se")
-    groups: dict[str, list[list[str]]] = {}
-    for line in lines[1:]:
-        groups.setdefault(line[0], []).append(line)
-    parse = lambda cells: [float(x) if x else np.nan for x in cells]
-    return [
-        Table(
-            rows=[line[1] for line in group],
-            columns=columns,
-            mean=np.array([parse(line[2::2]) for line in group]).reshape(len(group), -1),
-            se=np.array([parse(line[3::2]) for line in group]).reshape(len(group), -1),
-            name=name,
-        )
-        for name, group in groups.items()
-    ]
+def _rows_of(matrix, seeds: list, wanted: list) -> np.ndarray:
+    """The rows of `matrix [S, T]` (row i from `seeds[i]`) of the `wanted` seeds, in order."""
+    return np.asarray(matrix)[[list(seeds).index(s) for s in wanted]]

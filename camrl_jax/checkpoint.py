@@ -21,9 +21,6 @@ donate or overwrite the arrays at once, and a failed write raises there. With `a
 
 from __future__ import annotations
 
-import dataclasses
-import json
-import math
 import shutil
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -34,6 +31,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from camrl_jax import distributed
+from camrl_jax.config import config_differences
 
 DEFAULT_IGNORE = ("epochs", "out", "progress")  # config fields a resumed run may change
 COMMIT_FILE = "commit_success.txt"  # what orbax writes last, before the rename
@@ -281,53 +279,16 @@ def check_compatible(
 ) -> None:
     """Raise `CheckpointMismatchError` naming every field (dotted: `sac.batch_size`) whose value
     differs between the checkpoint's config and this run's, except `ignore`d fields (a name
-    ignores its sub-fields too). Configs are dicts or dataclasses; compared as JSON values."""
-    saved, now = _flatten_config(saved_config), _flatten_config(config)
-    ignore = tuple(ignore)
-    absent = object()
-    differ = []
-    for name in sorted(saved.keys() | now.keys()):
-        if any(name == i or name.startswith(f"{i}.") for i in ignore):
-            continue
-        a, b = saved.get(name, absent), now.get(name, absent)
-        if not _same(a, b):
-            show = lambda v: "(absent)" if v is absent else repr(v)
-            differ.append(f"{name}: saved {show(a)}, now {show(b)}")
+    ignores its sub-fields too); `camrl_jax.config.config_differences` compares them."""
+    differ = [
+        f"{name}: saved {saved!r}, now {now!r}"
+        for name, saved, now in config_differences(saved_config, config, ignore)
+    ]
     if differ:
         raise CheckpointMismatchError(
             f"the checkpoint's config differs from this run's in {len(differ)} field"
             f"{'s' if len(differ) > 1 else ''}: " + "; ".join(differ)
         )
-
-
-def _flatten_config(config) -> dict:
-    if dataclasses.is_dataclass(config) and not isinstance(config, type):
-        config = dataclasses.asdict(config)
-    if not isinstance(config, Mapping):
-        raise TypeError(f"a config must be a dict or a dataclass, not {type(config).__name__}")
-    config = json.loads(json.dumps(config, default=_no_json))  # tuples -> lists, as saved
-    flat = {}
-
-    def walk(node, prefix):
-        for key, value in node.items():
-            name = f"{prefix}{key}"
-            if isinstance(value, dict) and value:
-                walk(value, f"{name}.")
-            else:
-                flat[name] = value
-
-    walk(config, "")
-    return flat
-
-
-def _same(a, b) -> bool:
-    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
-        return True
-    return (type(a) is type(b) and a == b) or (_number(a) and _number(b) and a == b)
-
-
-def _number(x) -> bool:
-    return isinstance(x, int | float) and not isinstance(x, bool)
 
 
 def _no_json(value):

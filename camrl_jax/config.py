@@ -7,8 +7,11 @@ Every field a user can set is documented here; `validate` turns a bad value into
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 # Algorithms (`ALGO=`): CAMRL, the paper's baselines (camrl_jax.baselines), independent SAC.
 ALGOS = ("camrl", "sac", "ac", "mtsac", "mhsac", "pcgrad", "distral", "softmodule", "yolor")
@@ -133,7 +136,8 @@ class TrainConfig:
     update_every: int = 50  # env steps between two jitted update calls (G = this * UTD)
     replay_capacity: int = 0  # transitions per task; 0 = auto (see `replay_capacity_for`)
     eval_every: int = 10  # evaluate every this many epochs (and after the last)
-    eval_episodes: int = 1  # deterministic evaluation episodes per task
+    eval_episodes: int = 10  # deterministic evaluation episodes per task (SPEC section 12)
+    final_eval_episodes: int = 50  # the same, in the evaluation after the last epoch
     seed: int = 0
     envs: str = "async"  # one of ENV_STRATEGIES: subprocess or in-process vector env
     curriculum: str = ""  # one of CURRICULA: MiniGrid's mastering-rate teacher (mrcl) or none
@@ -182,8 +186,14 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
         _positive(name, getattr(cfg, name))
         if not isinstance(getattr(cfg, name), int):
             raise ConfigError(f"invalid {name}={getattr(cfg, name)!r}; it must be an integer")
-    for name in ("prefill", "replay_capacity", "eval_every", "eval_episodes", "seed", "ckpt_every"):
+    for name in ("prefill", "replay_capacity", "eval_every", "seed", "ckpt_every"):
         _positive(name, getattr(cfg, name), allow_zero=True)
+    for name in ("eval_episodes", "final_eval_episodes"):  # a run must measure something
+        if not isinstance(getattr(cfg, name), int) or getattr(cfg, name) < 1:
+            raise ConfigError(
+                f"invalid {name}={getattr(cfg, name)!r}; it must be a positive integer "
+                "(every run evaluates; SPEC section 12)"
+            )
     if not isinstance(cfg.devices, int) or cfg.devices < 0:
         raise ConfigError(
             f"invalid devices={cfg.devices!r}; it must be 0 (all) or a positive integer"
@@ -270,3 +280,63 @@ def replay_capacity_for(cfg: TrainConfig, num_tasks: int, bytes_per_transition: 
     run_steps = cfg.prefill + cfg.epochs * cfg.steps_per_epoch
     fits = DEFAULT_REPLAY_BUDGET_BYTES // (num_tasks * bytes_per_transition)
     return int(max(cfg.sac.batch_size, min(run_steps, MAX_REPLAY_PER_TASK, fits)))
+
+
+def config_fields(config: Mapping | Any) -> dict[str, Any]:
+    """A config (a dataclass, or the dict `config.json` or a checkpoint holds) as flat dotted
+    fields (`sac.batch_size`) with JSON values: tuples as lists, inf and NaN as None (as
+    `config.json` writes them)."""
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        config = dataclasses.asdict(config)
+    if not isinstance(config, Mapping):
+        raise TypeError(f"a config must be a dict or a dataclass, not {type(config).__name__}")
+
+    def plain(value):
+        if isinstance(value, float) and not math.isfinite(value):
+            return None
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        if isinstance(value, Mapping):
+            return {str(k): plain(v) for k, v in value.items()}
+        return value
+
+    flat = {}
+
+    def walk(node, prefix):
+        for key, value in node.items():
+            if isinstance(value, dict) and value:
+                walk(value, f"{prefix}{key}.")
+            else:
+                flat[f"{prefix}{key}"] = value
+
+    walk(json.loads(json.dumps(plain(config))), "")
+    return flat
+
+
+def config_differences(
+    first: Mapping | Any, second: Mapping | Any, ignore: Iterable[str] = ()
+) -> list[tuple[str, Any, Any]]:
+    """`(field, first's value, second's value)` of every dotted field whose values differ
+    (`config_fields`), sorted by name; a field absent from one side has `ABSENT` there. A name
+    in `ignore` ignores its sub-fields too. 1 and 1.0 count as equal, True and 1 do not."""
+    a, b, ignore = config_fields(first), config_fields(second), tuple(ignore)
+
+    def same(x, y):
+        number = lambda v: isinstance(v, int | float) and not isinstance(v, bool)
+        return (type(x) is type(y) and x == y) or (number(x) and number(y) and x == y)
+
+    return [
+        (name, a.get(name, ABSENT), b.get(name, ABSENT))
+        for name in sorted(a.keys() | b.keys())
+        if not any(name == i or name.startswith(f"{i}.") for i in ignore)
+        and not same(a.get(name, ABSENT), b.get(name, ABSENT))
+    ]
+
+
+class _Absent:
+    def __repr__(self) -> str:
+        return "(absent)"
+
+
+ABSENT = _Absent()
+"""The value `config_differences` shows for a field one config does not have."""

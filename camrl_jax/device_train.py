@@ -149,18 +149,14 @@ class OnDeviceLoop:
             self.env_steps += 1
 
     # --- evaluation ---------------------------------------------------------------------------
-    def evaluate(self) -> tuple[np.ndarray, np.ndarray]:
-        """Deterministic policy from a fresh reset, `eval_episodes` episodes per task, on device;
-        the training episodes restart afterwards."""
+    def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
+        """`episodes` deterministic-policy episodes of every task, on device, from their own
+        reset: the one the host loop's evaluation makes (the env's next reset key, which is not
+        consumed). The training episodes' env state and the reset key stay as they were."""
         if not hasattr(self, "_device_evaluate"):
             self._device_evaluate = jax.jit(self._evaluate_impl, static_argnums=2)
-        self.env.reset()
-        returns, successes = jax.device_get(
-            self._device_evaluate(self.state, self.env.env_state, self.cfg.eval_episodes)
-        )
-        self.obs = self.env.reset()
-        self.stats.discard_running()
-        return returns, successes
+        start = shard_tasks(self.env.peek_reset(), self.mesh)
+        return jax.device_get(self._device_evaluate(self.state, start, episodes))
 
     def _evaluate_impl(self, state, env_state, episodes: int):
         """Scan `episodes * max_episode_steps` steps (enough for `episodes` episodes of every

@@ -14,7 +14,8 @@ def evaluate(env: TaskEnv, policy: Callable[[np.ndarray], np.ndarray], episodes:
 
     All tasks step together; a task that finishes early keeps stepping but its extra episodes
     are ignored. An episode counts as a success if the suite's success flag was set at any
-    step. Returns `(mean_return [T], success_rate [T])`. Leaves `env` freshly reset.
+    step. Returns `(mean_return [T], success_rate [T])`. Starts from `env.reset()` and leaves
+    the tasks mid-episode: the caller restores (or resets) the training episodes.
     """
     num_tasks = env.num_tasks
     returns = np.zeros((num_tasks, episodes))
@@ -35,5 +36,4 @@ def evaluate(env: TaskEnv, policy: Callable[[np.ndarray], np.ndarray], episodes:
         running[finished] = 0.0
         succeeded[finished] = False
         obs = result.obs
-    env.reset()
     return returns.mean(axis=1), successes.mean(axis=1)

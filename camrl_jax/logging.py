@@ -8,10 +8,69 @@ from __future__ import annotations
 
 import json
 import math
+import platform
+import shlex
+import subprocess
+import sys
 import time
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+
+PROVENANCE_PACKAGES = (
+    "jax",
+    "jaxlib",
+    "flax",
+    "optax",
+    "orbax-checkpoint",
+    "mujoco",
+    "metaworld",
+    "brax",
+    "gymnasium",
+    "minigrid",
+    "numpy",
+    "rliable",
+)
+"""Packages whose versions `config.json` records (besides Python's)."""
+
+AGGREGATE_TAGS = ("eval_success", "eval_return", "train_return", "train_success")
+"""Per-task record entries that TensorBoard also gets as their mean over tasks (`<key>/mean`)."""
+
+
+def _git(*args: str) -> str | None:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        done = subprocess.run(
+            ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=10
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() if done.returncode == 0 else None
+
+
+def provenance() -> dict:
+    """What produced a run: the git commit of the camrl_jax source and whether its tree had
+    uncommitted changes (None outside a git checkout), the exact command line, and the versions
+    of Python and `PROVENANCE_PACKAGES` (None for one that is not installed)."""
+    commit = _git("rev-parse", "HEAD")
+    status = _git("status", "--porcelain", "--untracked-files=no") if commit else None
+
+    def version(name):
+        try:
+            return metadata.version(name)
+        except metadata.PackageNotFoundError:
+            return None
+
+    return {
+        "git_commit": commit,
+        "git_dirty": None if status is None else bool(status),
+        "command_line": shlex.join([sys.executable, *sys.argv]),
+        "versions": {
+            "python": platform.python_version(),
+            **{name: version(name) for name in PROVENANCE_PACKAGES},
+        },
+    }
 
 
 def to_jsonable(value):
@@ -56,12 +115,17 @@ class RunLogger:
             return
         step = record.get("env_steps", record.get("epoch", 0))
         for key, value in record.items():
+            if key == "time":  # the clock time: float32 would round it to 128 s (wall_time is kept)
+                continue
             if isinstance(value, (int, float)) and not isinstance(value, bool):
                 self._tb.add_scalar(key, value, step)
             elif isinstance(value, list) and len(value) == len(self.task_names):
+                numbers = [v for v in value if isinstance(v, (int, float))]
                 for name, v in zip(self.task_names, value):
                     if isinstance(v, (int, float)):
                         self._tb.add_scalar(f"{key}/{name}", v, step)
+                if key in AGGREGATE_TAGS and len(numbers) == len(value):
+                    self._tb.add_scalar(f"{key}/mean", float(np.mean(numbers)), step)
 
     def close(self) -> None:
         self._metrics.close()

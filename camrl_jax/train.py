@@ -47,7 +47,7 @@ from camrl_jax.checkpoint import (
 from camrl_jax.config import ALGOS, ConfigError, TrainConfig, replay_capacity_for, validate
 from camrl_jax.envs import TASK_SETS, TaskEnv, make_env
 from camrl_jax.evaluate import evaluate
-from camrl_jax.logging import RunLogger
+from camrl_jax.logging import RunLogger, provenance
 from camrl_jax.results import write_results
 from camrl_jax.sharding import (
     acting_device,
@@ -62,7 +62,12 @@ METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_los
 # Config fields a resumed run may change (the rest must equal the checkpoint's).
 RESUMABLE_FIELDS = ("epochs", "out", "progress", "ckpt_every", "devices")
 CKPT_SECONDS = 600.0  # `ckpt_every=0`: checkpoint after the first epoch this long after the last
-WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s")  # differ between identical runs
+WALL_CLOCK_FIELDS = (
+    "time",
+    "wall_time",
+    "env_steps_per_s",
+    "eval_time",
+)  # differ between identical runs
 # What a multi-process run supports: the parallel-mode trainer on host-stepped suites whose
 # tasks can be built apart (CAMRL's curriculum mode and the on-policy loop run in one process).
 MULTI_PROCESS_SUITES = ("metaworld", "atari")
@@ -419,16 +424,24 @@ class Trainer:
         """`EpisodeStats.means` of all T tasks (gathered from every process)."""
         return tuple(self._gather(m) for m in self.stats.means())
 
-    def evaluate(self) -> tuple[np.ndarray, np.ndarray]:
-        """Deterministic-policy evaluation; the training episodes restart afterwards."""
+    def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
+        """`episodes` deterministic-policy episodes of every task, all tasks stepping together
+        (SPEC section 12): `(mean return [T], success rate [T])`. The training episodes are not
+        touched: the environments' state is saved before and restored after, so they continue
+        where they were (a suite that cannot save its state, Atari, restarts them). The replay
+        buffer never sees an evaluation step."""
         self._set_acting(self.state)
         policy = lambda obs: np.asarray(self._act_deterministic(self._acting, self._all_rows(obs)))[
             self.local
         ]
+        training = self.env.get_state()
         with self.env.evaluation():
-            result = evaluate(self.env, policy, self.cfg.eval_episodes)
-        self.obs = self.env.reset()
-        self.stats.discard_running()
+            result = evaluate(self.env, policy, episodes)
+        if training is not None:
+            self.env.set_state(training)
+        else:
+            self.obs = self.env.reset()
+            self.stats.discard_running()
         return tuple(self._gather(r) for r in result)
 
     # --- the run ------------------------------------------------------------------------------
@@ -466,8 +479,12 @@ class Trainer:
             for epoch in range(self.epoch, cfg.epochs):
                 record = {"epoch": epoch, **self.train_epoch(epoch), **self.env.epoch_metrics()}
                 last = epoch == cfg.epochs - 1
-                if cfg.eval_episodes and (last or (epoch + 1) % max(cfg.eval_every, 1) == 0):
-                    record["eval_return"], record["eval_success"] = self.evaluate()
+                if last or (epoch + 1) % max(cfg.eval_every, 1) == 0:
+                    episodes = cfg.final_eval_episodes if last else cfg.eval_episodes
+                    began = time.perf_counter()
+                    record["eval_return"], record["eval_success"] = self.evaluate(episodes)
+                    record["eval_episodes"] = episodes
+                    record["eval_time"] = time.perf_counter() - began
                 restarts = self.log_worker_restarts(run_dir, epoch)
                 if restarts:
                     record["worker_restarts"] = restarts
@@ -582,7 +599,7 @@ class Trainer:
             "devices": [str(d) for d in self.mesh.devices.flat],
             "acting_device": str(self._acting_device or "the task mesh"),
             "processes": self.processes,
-            "jax_version": jax.__version__,
+            "provenance": provenance(),
         }
 
     def close(self) -> None:

@@ -1,49 +1,92 @@
 """`make compare`: several algorithms (and CAMRL ablation presets) on the same tasks, seeds and
 budget, one table.
 
-    python experiments/compare.py --tasks mt10 --algos camrl,sac --seeds 3 --epochs 20
+    python experiments/compare.py --tasks mt10 --algos camrl,sac --seeds 3 --epochs 20 \
+        --baseline sac
     python experiments/compare.py --tasks mt10 --algos "" --presets default,amrl,c0 --seeds 3
     python experiments/compare.py --tasks mt10 --algos camrl --distral-grid --seeds 3
 
 Each run goes to `<out>/<algo>/seed<s>/` (a full run directory; seeds 0..n-1), each preset's
 CAMRL runs to `<out>/camrl-<preset>/seed<s>/`; with `--distral-grid` the paper's nine Distral
 settings `(1/beta, epsilon)` run as columns `distral-ib<1/beta>-lr<epsilon>` (the paper reports
-the best one). Finished runs are reused. The side-by-side table
-of the final deterministic evaluation (per-task mean return with the standard error over seeds
-in brackets, the best in bold, the mean over tasks; then for Meta-World and MiniGrid the success
-rate with its mean over tasks and IQM over seeds) is written to `<out>/compare.{md,csv,tex}`,
-the presets' table to `<out>/ablation.{md,csv,tex}` (see experiments/tables.py).
+the best one). A finished run is reused only if its stored configuration equals the requested
+one in every field; a directory that holds a run of other settings is left alone and the run
+goes to `<out>/<column>-<digest>/seed<s>/` instead (the digest names the settings), with a line
+saying which fields differ. The tables (experiments/tables.py: per-task means with standard
+errors, rliable's IQM, mean, median and optimality gap with 95% CIs, and with `--baseline`
+the probability of improvement and the paired per-seed differences against it) go to
+`<out>/compare.*`, the presets' to `<out>/ablation.*` (baseline: the `default` preset); the
+comparison figures (experiments/figures.py) to `<out>/figures/`.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import hashlib
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from run import _OneLineParser
+from run import _OneLineParser, config_from_args, parse_args
 from tables import (
     ABLATION_PREFIX,
+    TableError,
     ablation_table,
     algorithm_table,
-    budget_text,
-    final_eval,  # noqa: F401  (part of this script's interface)
-    load_group,
+    load_runs,
 )
+
+from camrl_jax.aggregate import BOOTSTRAP_REPS
+from camrl_jax.config import config_differences, config_fields
 
 
 def finished(run_dir: Path, epochs: int) -> bool:
-    """Whether `run_dir` holds a complete run of `epochs` epochs (then compare reuses it)."""
+    """Whether `run_dir` holds a complete run of `epochs` epochs: its last record is of the last
+    epoch and holds the final evaluation."""
     path = run_dir / "metrics.jsonl"
     if not path.exists() or not path.read_text().strip():
         return False
     try:
-        return json.loads(path.read_text().splitlines()[-1])["epoch"] == epochs - 1
-    except (json.JSONDecodeError, KeyError):
+        last = json.loads(path.read_text().splitlines()[-1])
+        return last["epoch"] == epochs - 1 and last.get("eval_return") is not None
+    except (json.JSONDecodeError, KeyError, TypeError):
         return False
+
+
+def stored_config(run_dir: Path) -> dict | None:
+    """The configuration in `run_dir/config.json`, or None if there is none (not a run)."""
+    try:
+        return json.loads((run_dir / "config.json").read_text(encoding="utf-8"))["config"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def settings_digest(cfg) -> str:
+    """8 hex digits naming every setting of `cfg` but the seed and the directory."""
+    fields = {k: v for k, v in config_fields(cfg).items() if k not in ("seed", "out")}
+    return hashlib.sha256(json.dumps(fields, sort_keys=True).encode()).hexdigest()[:8]
+
+
+def place_run(out: Path, column: str, seed: int, cfg):
+    """`(run directory, cfg with that out)` of one run: `<out>/<column>/seed<s>/` unless it holds
+    a run of other settings, then `<out>/<column>-<digest>/seed<s>/` (printed, naming the
+    fields). Raises ConfigError if that one is taken too (it never is but by a digest clash)."""
+    from camrl_jax.config import ConfigError
+
+    for group in (column, f"{column}-{settings_digest(cfg)}"):
+        run_dir = out / group / f"seed{seed}"
+        wanted = cfg.replace(out=str(run_dir))
+        stored = stored_config(run_dir)
+        if stored is None:
+            return run_dir, wanted
+        differ = config_differences(stored, wanted)
+        if not differ:
+            return run_dir, wanted
+        shown = "; ".join(f"{name}: {a!r} there, {b!r} here" for name, a, b in differ)
+        print(f"{column} seed {seed}: {run_dir} holds a run with other settings ({shown})")
+    raise ConfigError(f"no directory for {column} seed {seed}: {run_dir} is taken as well")
 
 
 def _names(text: str) -> list[str]:
@@ -69,16 +112,24 @@ def algorithm_columns(args) -> list[str]:
     return _names(args.algos) + grid
 
 
-def _configs(args, out: Path) -> dict:
-    """`{(column dir, seed): (TrainConfig, preset name)}` of every run; raises ConfigError."""
-    from camrl_jax.config import (
-        DISTRAL_GRID,
-        ConfigError,
-        DistralConfig,
-        TrainConfig,
-        preset,
-        validate,
-    )
+def run_options(args, algo: str, preset_name: str, distral, seed: int) -> list[str]:
+    """The `run.py` options of one run (all but `--out`)."""
+    options = [
+        *("--tasks", args.tasks, "--algo", algo, "--seed", str(seed), "--preset", preset_name),
+        *(["--prior", args.prior] if args.prior else []),
+        *(distral_args(distral) if algo == "distral" else []),
+    ]
+    for flag in ("epochs", "envs", "curriculum", "eval_episodes", "final_eval_episodes"):
+        value = getattr(args, flag)
+        if value not in (None, ""):
+            options += [f"--{flag.replace('_', '-')}", str(value)]
+    return options
+
+
+def _plan(args, out: Path) -> dict:
+    """`{(column, seed): (run directory, TrainConfig, run.py options)}` of every run, each config
+    the one `run.py` builds from those options; raises ConfigError."""
+    from camrl_jax.config import DISTRAL_GRID, ConfigError, DistralConfig, validate
     from camrl_jax.envs import TASK_SETS
 
     algos, presets = _names(args.algos), _names(args.presets)
@@ -86,39 +137,30 @@ def _configs(args, out: Path) -> dict:
         raise ConfigError("nothing to run: --algos and --presets are both empty")
     if args.seeds < 1:
         raise ConfigError(f"invalid seeds={args.seeds}; it must be at least 1")
-    prior = {"prior": args.prior} if args.prior else {}
-    fields = (("epochs", args.epochs), ("envs", args.envs), ("curriculum", args.curriculum))
-    base = {k: v for k, v in fields if v}
-    runs = [(algo, algo, args.preset, DistralConfig()) for algo in algos]
-    runs += [(f"{ABLATION_PREFIX}{name}", "camrl", name, DistralConfig()) for name in presets]
+    if args.baseline and args.baseline not in algorithm_columns(args):
+        raise ConfigError(
+            f"unknown baseline {args.baseline!r}; valid choices: the compared algorithms "
+            f"{', '.join(algorithm_columns(args))}"
+        )
+    columns = [(algo, algo, args.preset, DistralConfig()) for algo in algos]
+    columns += [(f"{ABLATION_PREFIX}{name}", "camrl", name, DistralConfig()) for name in presets]
     if args.distral_grid:
-        runs += [
+        columns += [
             (distral_column(b, e), "distral", args.preset, DistralConfig(inv_beta=b, lr=e))
             for b, e in DISTRAL_GRID
         ]
-    camrl = {name: preset(name, **prior) for name in dict.fromkeys([args.preset, *presets])}
-    return {
-        (column, seed): (
-            validate(
-                TrainConfig(
-                    tasks=args.tasks,
-                    algo=algo,
-                    seed=seed,
-                    out=str(out / column / f"seed{seed}"),
-                    camrl=camrl[name],
-                    distral=distral,
-                    **base,
-                ),
-                tuple(TASK_SETS),
-            ),
-            name,
-        )
-        for column, algo, name, distral in runs
-        for seed in range(args.seeds)
-    }
+    plan = {}
+    for column, algo, preset_name, distral in columns:
+        for seed in range(args.seeds):
+            options = run_options(args, algo, preset_name, distral, seed)
+            cfg = validate(config_from_args(parse_args(options)), tuple(TASK_SETS))
+            run_dir, cfg = place_run(out, column, seed, cfg)
+            plan[column, seed] = (run_dir, cfg, [*options, "--out", str(run_dir)])
+    return plan
 
 
-def main(argv=None) -> int:
+def parse_compare_args(argv=None):
+    """The command line of `make compare` (see the module docstring)."""
     p = _OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", default="mt10")
     p.add_argument("--algos", default="camrl,sac", help="comma-separated algorithms")
@@ -132,6 +174,10 @@ def main(argv=None) -> int:
     p.add_argument("--epochs", type=int)
     p.add_argument("--envs")
     p.add_argument("--curriculum", help="MiniGrid: mrcl (default) or none, for every algorithm")
+    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task (default 10)")
+    p.add_argument(
+        "--final-eval-episodes", type=int, help="final evaluation episodes per task (default 50)"
+    )
     p.add_argument(
         "--distral-grid",
         action="store_true",
@@ -139,66 +185,81 @@ def main(argv=None) -> int:
     )
     p.add_argument("--preset", default="default", help="the CAMRL preset of --algos camrl")
     p.add_argument("--prior", default="")
+    p.add_argument(
+        "--baseline",
+        default="",
+        help="an algorithm of --algos: report every other's probability of improvement over it "
+        "and the paired per-seed differences",
+    )
+    p.add_argument(
+        "--bootstrap-reps",
+        type=int,
+        default=BOOTSTRAP_REPS,
+        help=f"bootstrap replications of every confidence interval (default {BOOTSTRAP_REPS})",
+    )
+    p.add_argument("--no-figures", action="store_true", help="do not draw the comparison figures")
     p.add_argument("--out", help="default runs/compare-<tasks>-<time>")
-    args = p.parse_args(argv)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_compare_args(argv)
     from camrl_jax.config import ConfigError
     from camrl_jax.envs import TASK_SETS
 
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out or f"runs/compare-{args.tasks}-{stamp}")
     try:
-        configs = _configs(args, out)
+        plan = _plan(args, out)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     # One process per run: each gets a fresh JAX runtime and forks its env workers cleanly.
-    for (column, seed), (cfg, preset_name) in configs.items():
-        if finished(Path(cfg.out), cfg.epochs):
-            print(f"{column} seed {seed}: using the finished run in {cfg.out}")
+    for (column, seed), (run_dir, cfg, options) in plan.items():
+        if finished(run_dir, cfg.epochs):
+            print(f"{column} seed {seed}: using the finished run in {run_dir} (same settings)")
             continue
-        cmd = [
-            sys.executable,
-            str(Path(__file__).parent / "run.py"),
-            "--tasks",
-            args.tasks,
-            "--algo",
-            cfg.algo,
-            "--seed",
-            str(seed),
-            "--out",
-            cfg.out,
-            "--preset",
-            preset_name,
-            *(["--prior", args.prior] if args.prior else []),
-            *(["--epochs", str(args.epochs)] if args.epochs else []),
-            *(["--envs", args.envs] if args.envs else []),
-            *(["--curriculum", args.curriculum] if args.curriculum else []),
-            *(distral_args(cfg.distral) if cfg.algo == "distral" else []),
-        ]
+        cmd = [sys.executable, str(Path(__file__).parent / "run.py"), *options]
         code = subprocess.run(cmd).returncode
         if code:
             print(f"error: run {column} seed {seed} failed (exit code {code})", file=sys.stderr)
             return code
-    runs = {
-        column: load_group(out / column, range(args.seeds))
-        for column in dict.fromkeys(column for column, _ in configs)
-    }
-    names = next(iter(runs.values())).task_names
-    cfg0 = next(iter(configs.values()))[0]
-    budget = budget_text(args.tasks, cfg0.epochs, cfg0.steps_per_epoch, args.seeds)
+    dirs = {}
+    for (column, _), (run_dir, _, _) in plan.items():
+        dirs.setdefault(column, []).append(run_dir)
+    try:
+        runs = {column: load_runs(paths) for column, paths in dirs.items()}
+    except TableError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     suite = TASK_SETS[args.tasks.lower()].suite
     columns = algorithm_columns(args)
-    algos = {c: (r.returns, r.success) for c, r in runs.items() if c in columns}
-    presets = {
-        c[len(ABLATION_PREFIX) :]: (r.returns, r.success) for c, r in runs.items() if c not in algos
-    }
+    algos = {c: r for c, r in runs.items() if c in columns}
+    presets = {c[len(ABLATION_PREFIX) :]: r for c, r in runs.items() if c not in algos}
+    common = dict(suite=suite, reps=args.bootstrap_reps)
     if algos:
-        print(algorithm_table(out, names, algos, budget, suite))
+        print(algorithm_table(out, algos, baseline=args.baseline, run_dirs=dirs, **common))
         print(f"table written to {out / 'compare.md'}")
     if presets:
-        print(ablation_table(out, names, presets, budget, suite))
+        base = "default" if "default" in presets and len(presets) > 1 else ""
+        preset_dirs = {c[len(ABLATION_PREFIX) :]: d for c, d in dirs.items() if c not in algos}
+        print(ablation_table(out, presets, baseline=base, run_dirs=preset_dirs, **common))
         print(f"ablation table written to {out / 'ablation.md'}")
+    if not args.no_figures:
+        _figures(dirs, out / "figures", args.bootstrap_reps)
     return 0
+
+
+def _figures(dirs: dict, out: Path, reps: int) -> None:
+    """experiments/figures.py's comparison figures; a failure to draw them is reported and
+    leaves the runs and tables as written."""
+    try:
+        from figures import comparison_figures
+
+        for name, path in comparison_figures(dirs, out, reps=reps).items():
+            print(f"figure {name}: {path}")
+    except Exception as e:  # the runs are complete; never lose them over a plot
+        print(f"warning: figures not drawn ({type(e).__name__}: {e})", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -62,7 +62,14 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps-per-epoch", type=int, help="K env steps per task per epoch")
     p.add_argument("--prefill", type=int, help="random-action steps per task before epoch 0")
     p.add_argument("--eval-every", type=int, help="evaluate every this many epochs")
-    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task")
+    p.add_argument(
+        "--eval-episodes", type=int, help="deterministic evaluation episodes per task (default 10)"
+    )
+    p.add_argument(
+        "--final-eval-episodes",
+        type=int,
+        help="evaluation episodes per task after the last epoch (default 50)",
+    )
     p.add_argument("--replay-capacity", type=int, help="transitions per task (0 = auto)")
     p.add_argument("--batch-size", type=int, help="transitions per task per update")
     p.add_argument("--distral-inv-beta", type=float, help="Distral's entropy cost 1/beta")
@@ -116,6 +123,7 @@ def config_from_args(args: argparse.Namespace):
         "prefill",
         "eval_every",
         "eval_episodes",
+        "final_eval_episodes",
         "replay_capacity",
         "ckpt_every",
         "devices",

@@ -1,19 +1,25 @@
 """Results tables of a compare directory: algorithms side by side, CAMRL ablation presets.
 
-    python experiments/tables.py runs/compare-mt10-20250101-120000
+    python experiments/tables.py runs/compare-mt10-20250101-120000 [--baseline sac]
 
 A compare directory holds run directories `<out>/<algo>/seed<s>/` and
 `<out>/camrl-<preset>/seed<s>/`; each run counts with its final evaluation (`final_eval`).
-`algorithm_table` writes `<out>/compare.{md,csv,tex}` (algorithms as columns), `ablation_table`
-writes `<out>/ablation.{md,csv,tex}` (presets as columns). Each has the per-task mean return
-with the standard error over seeds, the mean over tasks, and for suites with a success flag
-(Meta-World, MiniGrid) the per-task success rate, its mean over tasks and its IQM over seeds.
-The command line rebuilds both from an existing compare directory.
+`algorithm_table` writes `<out>/compare.*` (algorithms as columns), `ablation_table` writes
+`<out>/ablation.*` (presets as columns). Each has the per-task mean return with the standard
+error over seeds and the mean over tasks, for suites with a success flag (Meta-World, MiniGrid)
+the same of the success rate, and then the rliable aggregates of the `runs x tasks` score
+matrix (SPEC section 12; `camrl_jax.aggregate`): IQM, mean, median and optimality gap with 95%
+stratified-bootstrap CIs and, against a baseline, the probability of improvement and the paired
+per-seed differences. Files: `<stem>.md` (all of it), `<stem>.csv` (the per-task tables),
+`<stem>.tex`, `<stem>-aggregates.csv` and the score matrices `<stem>-scores.json` / `.csv`.
+Every caption states the budget, the seeds and the evaluation episodes. The command line
+rebuilds both from an existing compare directory.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import csv
+import io
 import json
 import re
 import sys
@@ -25,8 +31,23 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from run import _OneLineParser
 
-from camrl_jax.aggregate import Table, mean_se, summarize_over_tasks, tables_to_csv
+from camrl_jax.aggregate import (
+    BOOTSTRAP_REPS,
+    Comparison,
+    compare_columns,
+    mean_se,
+    summarize_over_tasks,
+)
 from camrl_jax.envs.registry import TASK_SETS
+from camrl_jax.table import (
+    Table,
+    comparison_caption,
+    comparison_cells,
+    comparison_csv,
+    tables_to_csv,
+    text_table_latex,
+    text_table_markdown,
+)
 
 SUCCESS_SUITES = ("metaworld", "minigrid")
 """Suites whose success rate means something (the others report 0)."""
@@ -40,13 +61,16 @@ class TableError(ValueError):
 
 
 class Runs(NamedTuple):
-    """The final evaluations of one column's seeds: `returns` and `success` are `[S, T]`."""
+    """The final evaluations of one column's runs: `returns` and `success` are `[S, T]`, row
+    `i` from seed `seeds[i]`."""
 
     task_names: list[str]
     returns: np.ndarray
     success: np.ndarray
-    config: dict  # config.json of the first seed
+    config: dict  # config.json of the first run
     notes: list[str]  # runs that are unfinished or were skipped
+    seeds: list[int]
+    eval_episodes: list[int | None]  # episodes per task of each run's final evaluation
 
 
 def final_eval(run_dir: Path) -> dict:
@@ -73,19 +97,26 @@ def _seed_dirs(group_dir: Path) -> list[Path]:
 
 
 def load_group(group_dir: Path, seeds=None) -> Runs:
-    """Final evaluations of `group_dir/seed<s>/` for `seeds` (every seed directory if None).
-
-    With `seeds` given, each run must have an evaluation (else `TableError`); without, runs
-    that have none are skipped and named in `notes`, as are runs that are not finished.
-    """
+    """`load_runs` of `group_dir/seed<s>/` for `seeds` (every seed directory if None)."""
     group_dir = Path(group_dir)
     dirs = [group_dir / f"seed{s}" for s in seeds] if seeds is not None else _seed_dirs(group_dir)
+    if not dirs:
+        raise TableError(f"no evaluated runs in {group_dir} (expected seed<s>/metrics.jsonl)")
+    return load_runs(dirs, required=seeds is not None)
+
+
+def load_runs(run_dirs, required: bool = True) -> Runs:
+    """The final evaluations of `run_dirs` (runs of one configuration but the seed).
+
+    With `required`, each run must have an evaluation (else `TableError`); without, runs that
+    have none are skipped and named in `notes`, as are runs that are not finished.
+    """
     names, rows, config, notes, first = None, [], None, [], None
-    for run_dir in dirs:
+    for run_dir in map(Path, run_dirs):
         try:
             record = final_eval(run_dir)
         except TableError as e:
-            if seeds is not None:
+            if required:
                 raise
             notes.append(f"skipped {run_dir}: {e}")
             continue
@@ -97,18 +128,21 @@ def load_group(group_dir: Path, seeds=None) -> Runs:
         if names is not None and run_names != names:
             raise TableError(f"{run_dir} has tasks {run_names}; {first} has {names}")
         names, config, first = run_names, config or run_cfg, first or run_dir
-        epochs = run_cfg.get("config", {}).get("epochs")
+        settings = run_cfg.get("config", {})
+        epochs = settings.get("epochs")
         if epochs is not None and record["epoch"] != epochs - 1:
             notes.append(
                 f"{run_dir} is unfinished: its last evaluation is of epoch {record['epoch'] + 1} "
                 f"of {epochs}"
             )
         success = record.get("eval_success")
-        rows.append((record["eval_return"], [np.nan] * len(names) if success is None else success))
+        success = [np.nan] * len(names) if success is None else success
+        seed = settings.get("seed", int(run_dir.name[4:]) if run_dir.name[4:].isdigit() else 0)
+        rows.append((record["eval_return"], success, seed, record.get("eval_episodes")))
     if not rows:
-        raise TableError(f"no evaluated runs in {group_dir} (expected seed<s>/metrics.jsonl)")
+        raise TableError(f"no evaluated runs in {', '.join(map(str, run_dirs))}")
     returns, success = (np.array([r[i] for r in rows], float) for i in (0, 1))
-    return Runs(names, returns, success, config, notes)
+    return Runs(names, returns, success, config, notes, [r[2] for r in rows], [r[3] for r in rows])
 
 
 def suite_of(task_names) -> str | None:
@@ -117,10 +151,40 @@ def suite_of(task_names) -> str | None:
     return next((ts.suite for ts in TASK_SETS.values() if names <= set(ts.tasks)), None)
 
 
-def build_tables(task_names, results: dict, suite: str | None = None) -> list[Table]:
+def score_metric(suite: str | None) -> str:
+    """The score of the aggregates: the success rate where the suite has one, else the return."""
+    return "success" if suite in SUCCESS_SUITES else "return"
+
+
+def protocol_text(config: dict, seeds: int, eval_episodes) -> str:
+    """The caption sentence every table carries (SPEC section 12): budget in env steps per
+    task, seeds, evaluation episodes; with fewer than 3 seeds, that no difference can be
+    claimed. `config` is a run's `config.json` "config"; `eval_episodes` the episodes of the
+    final evaluations (one value, or several if the runs differ)."""
+    epochs, steps, prefill = (config.get(k) for k in ("epochs", "steps_per_epoch", "prefill"))
+    if isinstance(epochs, int) and isinstance(steps, int):
+        after = f", after {prefill:,} random prefill steps" if prefill else ""
+        budget = f"{epochs * steps:,} env steps per task ({epochs} epochs x {steps}{after})"
+    else:
+        budget = "an unknown number of env steps per task"
+    shown = sorted({e for e in eval_episodes if e is not None})
+    episodes = (
+        "episodes not recorded"
+        if not shown
+        else f"{'-'.join(map(str, (shown[0], shown[-1]) if len(shown) > 1 else shown))} "
+        "deterministic episodes per task"
+    )
+    text = f"Budget: {budget}; {seeds} seed(s); final evaluation: {episodes}."
+    if seeds < 3:
+        text += " With fewer than 3 seeds no claim of a difference is possible."
+    return text
+
+
+def build_tables(task_names, results: dict, suite: str | None = None, note: str = "") -> list:
     """`results[column] = (returns [S, T], success [S, T])` -> the return table and, for a
-    suite in `SUCCESS_SUITES`, the success-rate table (`suite` None: inferred from the tasks).
-    S may differ between columns; NaN marks a missing value (see `camrl_jax.aggregate`)."""
+    suite in `SUCCESS_SUITES`, the success-rate table (`suite` None: inferred from the tasks);
+    `note` ends each caption (the protocol). S may differ between columns; NaN marks a missing
+    value (see `camrl_jax.aggregate`)."""
     names, columns = list(task_names), list(results)
     if not columns:
         raise ValueError("no results to tabulate")
@@ -133,80 +197,143 @@ def build_tables(task_names, results: dict, suite: str | None = None) -> list[Ta
                 f"[S, T] with T = {len(names)} tasks"
             )
         arrays[key] = (ret, suc)
-    metrics = [("return", 0, 1, "Deterministic evaluation return", False)]
+    metrics = [("return", 0, 1, "Deterministic evaluation return")]
     if (suite or suite_of(names)) in SUCCESS_SUITES:
-        metrics.append(("success", 1, 2, "Deterministic evaluation success rate", True))
+        metrics.append(("success", 1, 2, "Deterministic evaluation success rate"))
     tables, t = [], len(names)
-    for name, index, digits, what, with_iqm in metrics:
-        # rows: the tasks, "mean" (over tasks, SE over seeds), "IQM" (over seeds, no SE)
-        mean = np.full((t + 1 + with_iqm, len(columns)), np.nan)
+    for name, index, digits, what in metrics:
+        mean = np.full((t + 1, len(columns)), np.nan)  # rows: the tasks, then "mean"
         se = mean.copy()
         for c, key in enumerate(columns):
             values = arrays[key][index]
             mean[:t, c], se[:t, c] = mean_se(values)
-            mean[t, c], se[t, c], task_iqm = summarize_over_tasks(values)
-            if with_iqm:
-                mean[t + 1, c] = task_iqm
-        iqm_note = "; IQM: the interquartile mean over seeds of the mean over tasks"
+            mean[t, c], se[t, c] = summarize_over_tasks(values)
         caption = (
             f"{what} per task, the mean over seeds (standard error in brackets); best in bold. "
-            f"mean: the mean over tasks{iqm_note if with_iqm else ''}."
-        )
-        rows = [*names, "mean", *(["IQM"] if with_iqm else [])]
+            f"mean: the mean over tasks. {note}"
+        ).strip()
         tables.append(
             Table(
-                rows,
+                [*names, "mean"],
                 columns,
                 mean,
                 se,
                 digits=digits,
                 name=name,
                 caption=caption,
-                summary_rows=1 + with_iqm,
+                summary_rows=1,
             )
         )
     return tables
 
 
-def write_tables(out: Path, stem: str, title: str, tables: list[Table], budget: str = "") -> str:
-    """Write `<out>/<stem>.md`, `.csv` and `.tex` (the budget in the heading and the LaTeX
-    captions) and return the Markdown text."""
+# --- rliable aggregates ------------------------------------------------------------------------
+def compare_runs(
+    runs: dict, suite: str | None, baseline: str = "", reps: int = BOOTSTRAP_REPS
+) -> Comparison:
+    """`runs[column] = Runs` -> `camrl_jax.aggregate.compare_columns` of their final
+    evaluations (score: the success rate where the suite has one, else the return)."""
+    if baseline and baseline not in runs:
+        raise TableError(f"baseline {baseline!r} is not among the columns {', '.join(runs)}")
+    values = {c: {"success": r.success, "return": r.returns} for c, r in runs.items()}
+    seeds = {c: list(r.seeds) for c, r in runs.items()}
+    return compare_columns(values, seeds, score_metric(suite), baseline, reps)
+
+
+def score_matrices(runs: dict, run_dirs: dict | None = None) -> dict:
+    """The `runs x tasks` matrices the tables used, as JSON: per column its seeds, run
+    directories (if given), evaluation episodes, and the `return` and `success` matrices."""
+    first = next(iter(runs.values()))
+    return {
+        "tasks": list(first.task_names),
+        "columns": {
+            column: {
+                "seeds": list(r.seeds),
+                **({"run_dirs": [str(d) for d in run_dirs[column]]} if run_dirs else {}),
+                "eval_episodes": list(r.eval_episodes),
+                "return": np.asarray(r.returns).tolist(),
+                "success": np.asarray(r.success).tolist(),
+            }
+            for column, r in runs.items()
+        },
+    }
+
+
+def score_csv(runs: dict) -> str:
+    """The score matrices as long CSV: `column,seed,task,return,success`."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(["column", "seed", "task", "return", "success"])
+    for column, r in runs.items():
+        for i, seed in enumerate(r.seeds):
+            for t, task in enumerate(r.task_names):
+                writer.writerow([column, seed, task, repr(r.returns[i, t]), repr(r.success[i, t])])
+    return out.getvalue()
+
+
+# --- writing -----------------------------------------------------------------------------------
+def write_tables(
+    out: Path,
+    stem: str,
+    title: str,
+    runs: dict,
+    suite: str | None = None,
+    baseline: str = "",
+    reps: int = BOOTSTRAP_REPS,
+    run_dirs: dict | None = None,
+) -> str:
+    """Every file of one table set (see the module docstring) for `runs[column] = Runs`;
+    returns the Markdown text."""
     out = Path(out)
-    heading = f"# {title} ({budget})" if budget else f"# {title}"
-    text = "\n".join([heading, "", *(t.to_markdown() for t in tables)])
+    first = next(iter(runs.values()))
+    names = first.task_names
+    seeds = min(len(r.seeds) for r in runs.values())
+    episodes = [e for r in runs.values() for e in r.eval_episodes]
+    note = protocol_text(first.config.get("config", {}), seeds, episodes)
+    results = {c: (r.returns, r.success) for c, r in runs.items()}
+    tables = build_tables(names, results, suite, note)
+    comparison = compare_runs(runs, suite or suite_of(names), baseline, reps)
+    sizes = [len(r.seeds) for r in runs.values()]
+    caption = comparison_caption(comparison, sizes, len(names), note)
+    header, rows = comparison_cells(comparison)
+    markdown = [
+        f"## Aggregates ({comparison.score})",
+        "",
+        text_table_markdown(header, rows, caption),
+    ]
+    tasks = first.config.get("config", {}).get("tasks")
+    title = f"{title}: {tasks}" if tasks else title
+    text = "\n".join([f"# {title}", "", *(t.to_markdown() for t in tables), *markdown])
     (out / f"{stem}.md").write_text(text, encoding="utf-8")
     (out / f"{stem}.csv").write_text(tables_to_csv(tables), encoding="utf-8")
-    latex = [f"% {heading[2:]}; written by experiments/tables.py, needs \\usepackage{{booktabs}}"]
-    for t in tables:
-        caption = f"{t.caption} Budget: {budget}." if budget else t.caption
-        latex.append(dataclasses.replace(t, caption=caption).to_latex(label=f"tab:{stem}-{t.name}"))
+    (out / f"{stem}-aggregates.csv").write_text(comparison_csv(comparison), encoding="utf-8")
+    matrices = {"score": comparison.score, **score_matrices(runs, run_dirs)}
+    (out / f"{stem}-scores.json").write_text(json.dumps(matrices, indent=1), encoding="utf-8")
+    (out / f"{stem}-scores.csv").write_text(score_csv(runs), encoding="utf-8")
+    latex = [f"% {title}; written by experiments/tables.py, needs \\usepackage{{booktabs}}"]
+    latex += [t.to_latex(label=f"tab:{stem}-{t.name}") for t in tables]
+    latex.append(text_table_latex(header, rows, caption, f"tab:{stem}-aggregates"))
     (out / f"{stem}.tex").write_text("\n".join(latex), encoding="utf-8")
     return text
 
 
-def algorithm_table(out, task_names, results: dict, budget: str = "", suite=None) -> str:
-    """`results[algo] = (returns [S, T], success [S, T])` -> `<out>/compare.{md,csv,tex}`;
-    returns the Markdown text."""
-    tables = build_tables(task_names, results, suite)
-    return write_tables(Path(out), "compare", "Comparison", tables, budget)
+def algorithm_table(out, runs: dict, suite=None, baseline="", reps=BOOTSTRAP_REPS, **kw) -> str:
+    """`runs[algo] = Runs` -> `<out>/compare.*`; returns the Markdown text."""
+    return write_tables(Path(out), "compare", "Comparison", runs, suite, baseline, reps, **kw)
 
 
-def ablation_table(out, task_names, results: dict, budget: str = "", suite=None) -> str:
-    """`results[preset] = (returns [S, T], success [S, T])` (CAMRL with each ablation preset,
-    e.g. default, no_mode_switch, amrl, a_inf, ...) -> `<out>/ablation.{md,csv,tex}`;
-    returns the Markdown text."""
-    tables = build_tables(task_names, results, suite)
-    return write_tables(Path(out), "ablation", "CAMRL ablation presets", tables, budget)
+def ablation_table(out, runs: dict, suite=None, baseline="", reps=BOOTSTRAP_REPS, **kw) -> str:
+    """`runs[preset] = Runs` (CAMRL with each ablation preset, e.g. default, no_mode_switch,
+    amrl, a_inf, ...) -> `<out>/ablation.*`; returns the Markdown text."""
+    return write_tables(
+        Path(out), "ablation", "CAMRL ablation presets", runs, suite, baseline, reps, **kw
+    )
 
 
-def budget_text(tasks, epochs, steps_per_epoch, seeds) -> str:
-    """The budget line, e.g. `mt10, 50 epochs x 500 steps per task, 3 seed(s)`."""
-    return f"{tasks}, {epochs} epochs x {steps_per_epoch} steps per task, {seeds} seed(s)"
-
-
-def rebuild(out: Path) -> str:
+def rebuild(out: Path, baseline: str = "", reps: int = BOOTSTRAP_REPS) -> str:
     """Rebuild the tables of the compare directory `out` from its runs; returns the Markdown.
-    Notes on unfinished or skipped runs go to stderr."""
+    Notes on unfinished or skipped runs go to stderr. `baseline` (a column of the algorithm
+    table) adds the comparisons against it; the ablation table's baseline is `default`."""
     out = Path(out)
     if not out.is_dir():
         raise TableError(f"no compare directory {str(out)!r}")
@@ -224,24 +351,17 @@ def rebuild(out: Path) -> str:
     config = runs[first].config.get("config", {})
     task_set = TASK_SETS.get(str(config.get("tasks", "")).lower())
     suite = task_set.suite if task_set else None
-    counts = sorted({len(r.returns) for r in runs.values()})
-    seeds = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}-{counts[-1]}"
-    budget = budget_text(
-        *(config.get(k, "?") for k in ("tasks", "epochs", "steps_per_epoch")), seeds
-    )
-    algos = {
-        k: (r.returns, r.success) for k, r in runs.items() if not k.startswith(ABLATION_PREFIX)
-    }
+    algos = {k: r for k, r in runs.items() if not k.startswith(ABLATION_PREFIX)}
     presets = {
-        k[len(ABLATION_PREFIX) :]: (r.returns, r.success)
-        for k, r in runs.items()
-        if k.startswith(ABLATION_PREFIX)
+        k[len(ABLATION_PREFIX) :]: r for k, r in runs.items() if k.startswith(ABLATION_PREFIX)
     }
     texts = []
     if algos:
-        texts.append(algorithm_table(out, names, algos, budget, suite))
+        texts.append(algorithm_table(out, algos, suite, baseline, reps))
     if presets:
-        texts.append(ablation_table(out, names, _preset_order(presets), budget, suite))
+        presets = _preset_order(presets)
+        base = "default" if "default" in presets and len(presets) > 1 else ""
+        texts.append(ablation_table(out, presets, suite, base, reps))
     return "\n".join(texts)
 
 
@@ -256,9 +376,16 @@ def _preset_order(results: dict) -> dict:
 def main(argv=None) -> int:
     p = _OneLineParser(description=__doc__.splitlines()[0])
     p.add_argument("out", help="a compare directory (<out>/<algo>/seed<s>/, <out>/camrl-<p>/...)")
+    p.add_argument("--baseline", default="", help="compare every algorithm against this one")
+    p.add_argument(
+        "--bootstrap-reps",
+        type=int,
+        default=BOOTSTRAP_REPS,
+        help=f"bootstrap replications of every CI (default {BOOTSTRAP_REPS})",
+    )
     args = p.parse_args(argv)
     try:
-        print(rebuild(Path(args.out)))
+        print(rebuild(Path(args.out), args.baseline, args.bootstrap_reps))
     except TableError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -26,6 +26,7 @@ def tiny_train_config(**changes) -> TrainConfig:
         update_every=4,
         eval_every=1,
         eval_episodes=1,
+        final_eval_episodes=1,
         envs="sync",
         progress=False,
         sac=TINY_SAC,

@@ -1,5 +1,6 @@
-"""`camrl_jax.aggregate`: mean/SE and IQM over seeds against hand-computed values, the table
-model's best-of-row marking, and its Markdown, LaTeX and CSV writers."""
+"""`camrl_jax.aggregate`: mean/SE over seeds against hand-computed values; every aggregate
+across runs against rliable itself (point estimates exactly, CIs with a fixed seed) and against
+hand-computed values."""
 
 from __future__ import annotations
 
@@ -8,15 +9,19 @@ import warnings
 
 import numpy as np
 import pytest
+import rliable.library as rly
+import rliable.metrics as rl_metrics
 
 from camrl_jax.aggregate import (
-    Table,
-    iqm,
-    latex_escape,
+    AGGREGATES,
+    compare_columns,
+    interval_estimates,
+    mean_curve,
     mean_se,
+    paired_difference,
+    performance_profiles,
+    probability_of_improvement,
     summarize_over_tasks,
-    tables_from_csv,
-    tables_to_csv,
 )
 
 NAN = math.nan
@@ -55,192 +60,126 @@ def test_mean_se_refuses_no_seeds():
         mean_se(np.zeros((0, 3)))
 
 
-@pytest.mark.parametrize(
-    ("values", "expected"),
-    [
-        # S=4: sorted [1, 3, 4, 100], drop floor(4/4) = 1 each end -> (3 + 4) / 2
-        ([4.0, 1.0, 3.0, 100.0], 3.5),
-        # S=5: sorted [0, 2, 3, 4, 10], drop floor(5/4) = 1 each end -> (2 + 3 + 4) / 3
-        ([10.0, 0.0, 2.0, 4.0, 3.0], 3.0),
-        # S=8: sorted [1, 2, 3, 5, 6, 7, 8, 100], drop 2 each end -> (3 + 5 + 6 + 7) / 4
-        ([8.0, 1.0, 7.0, 2.0, 6.0, 3.0, 5.0, 100.0], 5.25),
-        # S=3: floor(3/4) = 0, nothing dropped -> (0 + 1 + 5) / 3
-        ([0.0, 5.0, 1.0], 2.0),
-        # NaN left out first: [1, 2, 3, 4] (S=4) -> (2 + 3) / 2
-        ([NAN, 4.0, 1.0, 2.0, 3.0], 2.5),
-    ],
-)
-def test_iqm_against_hand_computed_values(values, expected):
-    assert iqm(values) == pytest.approx(expected)
-
-
-def test_iqm_matches_scipy_trim_mean():
-    stats = pytest.importorskip("scipy.stats")
-    rng = np.random.default_rng(0)
-    for n in range(1, 21):
-        x = rng.normal(size=n)
-        assert iqm(x) == pytest.approx(stats.trim_mean(x, 0.25)), n
-
-
-def test_iqm_over_the_seed_axis_and_with_no_values():
-    # columns: S=4 each; [1, 2, 3, 4] -> 2.5, [0, 0, 10, 10] -> (0 + 10) / 2
-    values = np.array([[1.0, 0.0], [2.0, 10.0], [3.0, 0.0], [4.0, 10.0]])
-    np.testing.assert_allclose(iqm(values), [2.5, 5.0])
-    assert math.isnan(iqm([NAN, NAN]))
-
-
 def test_summarize_over_tasks():
     # per-seed means over T=2 tasks: [0.5, 1.0, 0.0, 0.5, NaN] (the last seed misses a task)
     success = [[1.0, 0.0], [1.0, 1.0], [0.0, 0.0], [0.0, 1.0], [1.0, NAN]]
-    mean, se, q = summarize_over_tasks(success)
+    mean, se = summarize_over_tasks(success)
     # seeds with a mean: [0.5, 1, 0, 0.5] -> mean 0.5, var (ddof=1) = (0 + .25 + .25 + 0) / 3
     assert mean == pytest.approx(0.5)
     assert se == pytest.approx(math.sqrt(0.5 / 3) / 2)
-    # IQM: sorted [0, 0.5, 0.5, 1], drop 1 each end -> 0.5
-    assert q == pytest.approx(0.5)
 
 
-def table(mean, se=None, **changes):
-    mean = np.asarray(mean, float)
-    rows = [f"t{i}" for i in range(mean.shape[0])]
-    columns = [f"c{j}" for j in range(mean.shape[1])]
-    se = np.zeros_like(mean) if se is None else se
-    return Table(rows, columns, mean, se, **changes)
+def scores_5x10():
+    """The issue's example: 5 seeds x 10 tasks of uniform scores."""
+    return np.random.default_rng(0).uniform(size=(5, 10))
 
 
-def test_best_per_row_marks_ties_and_skips_nan():
-    t = table(
-        [
-            [1.0, 3.0, 2.0],  # a clear best
-            [5.0, 5.0, 1.0],  # a tie: both marked
-            [2.0, 2.0, 2.0],  # all equal: nothing is best
-            [NAN, 2.0, 2.0],  # a tie of all the values there are: both marked
-            [NAN, 2.0, 1.0],  # NaN is never best
-            [NAN, NAN, NAN],  # nothing to mark
-            [1.04, 1.0449, 0.9],  # equal as shown with 1 digit (1.0, 1.0)
-            [math.inf, 1.0, 0.0],  # inf is not a value
-        ],
-        digits=1,
-    )
-    expected = [
-        [False, True, False],
-        [True, True, False],
-        [False, False, False],
-        [False, True, True],
-        [False, True, False],
-        [False, False, False],
-        [True, True, False],
-        [False, True, False],
-    ]
-    np.testing.assert_array_equal(t.best_per_row(), expected)
+def test_point_estimates_are_rliables_exactly():
+    x = scores_5x10()
+    est = interval_estimates({"a": x}, reps=200)["a"]
+    assert list(est) == ["IQM", "mean", "median", "optimality gap"]
+    assert est["IQM"].point == rl_metrics.aggregate_iqm(x)  # 0.5455, the mean is 0.5268
+    assert est["mean"].point == rl_metrics.aggregate_mean(x)
+    assert est["median"].point == rl_metrics.aggregate_median(x)
+    assert est["optimality gap"].point == rl_metrics.aggregate_optimality_gap(x)
+    assert est["IQM"].point == pytest.approx(0.54546, abs=1e-5)
 
 
-def test_best_per_row_lower_is_better_and_one_column():
-    np.testing.assert_array_equal(
-        table([[1.0, 3.0], [-2.0, -1.0]], higher_is_better=False).best_per_row(),
-        [[True, False], [True, False]],
-    )
-    assert not table([[1.0], [2.0]]).best_per_row().any()
+def test_confidence_intervals_are_rliables_with_a_fixed_seed():
+    x = scores_5x10()
+    ours = interval_estimates({"a": x}, reps=300, seed=7)["a"]
+    np.random.seed(7)  # rliable resamples from numpy's global generator
+    func = lambda s: np.array([f(s) for f in AGGREGATES.values()])
+    _, theirs = rly.get_interval_estimates({"a": x}, func, reps=300)
+    for k, name in enumerate(ours):
+        assert (ours[name].low, ours[name].high) == (theirs["a"][0, k], theirs["a"][1, k])
+        assert ours[name].low <= ours[name].point <= ours[name].high
+    again = interval_estimates({"a": x}, reps=300, seed=7)["a"]
+    assert again == ours  # reproducible
+    assert interval_estimates({"a": x}, reps=300, seed=8)["a"] != ours
 
 
-def test_table_checks_shapes():
-    with pytest.raises(ValueError, match=r"se has shape \(2,\); expected \[R, C\] = \[2, 1\]"):
-        Table(["a", "b"], ["x"], [[1.0], [2.0]], [1.0, 2.0])
+def test_the_global_numpy_generator_is_left_as_it_was():
+    np.random.seed(123)
+    expected = np.random.random()
+    np.random.seed(123)
+    interval_estimates({"a": scores_5x10()}, reps=50)
+    assert np.random.random() == expected
 
 
-def test_markdown_table():
-    t = Table(
-        ["a", "mean"],
-        ["camrl", "sac"],
-        [[12.0, 8.0], [NAN, 0.5]],
-        [[2.0, 0.0], [NAN, NAN]],
-        digits=1,
-        caption="Return.",
-    )
-    assert t.to_markdown() == (
-        "Return.\n\n"
-        "| task | camrl | sac |\n"
-        "|---|---:|---:|\n"
-        "| a | **12.0 (2.0)** | 8.0 (0.0) |\n"
-        "| mean | n/a | **0.5** |\n"
-    )
+def test_aggregates_against_hand_computed_values():
+    # 2 runs x 4 tasks; sorted: 0, 0, .2, .4, .6, .8, 1.5, 2 -> IQM drops 2 each end: .5
+    x = np.array([[0.0, 0.2, 0.6, 1.5], [0.0, 0.4, 0.8, 2.0]])
+    est = interval_estimates({"a": x}, reps=50)["a"]
+    assert est["IQM"].point == pytest.approx(0.5)
+    assert est["mean"].point == pytest.approx(5.5 / 8)
+    # task means: 0, .3, .7, 1.75 -> median (.3 + .7) / 2
+    assert est["median"].point == pytest.approx(0.5)
+    # clipped at 1: 0, .2, .6, 1, 0, .4, .8, 1 -> mean .5 -> gap .5
+    assert est["optimality gap"].point == pytest.approx(0.5)
+    assert list(interval_estimates({"a": x}, gap=False, reps=50)["a"]) == ["IQM", "mean", "median"]
 
 
-def test_latex_escape():
-    assert latex_escape("a_b 50% x&y $1 #2 {c} ~^\\") == (
-        r"a\_b 50\% x\&y \$1 \#2 \{c\} \textasciitilde{}\textasciicircum{}\textbackslash{}"
-    )
+def test_probability_of_improvement_against_hand_computed_values():
+    # task 0: x runs (1, 2) vs y runs (0, 3): 1>0, 2>0 win, 1<3, 2<3 lose -> 2/4
+    # task 1: x (5, 5) vs y (5, 4): 5=5 ties count 1/2 twice, 5>4 twice -> (1 + 2) / 4
+    x = np.array([[1.0, 5.0], [2.0, 5.0]])
+    y = np.array([[0.0, 5.0], [3.0, 4.0]])
+    p = probability_of_improvement({"x": x, "y": y}, "y", reps=100)
+    assert set(p) == {"x"}
+    assert p["x"].point == pytest.approx((0.5 + 0.75) / 2)
+    assert p["x"].point == rl_metrics.probability_of_improvement(x, y)
+    with pytest.raises(ValueError, match="baseline 'z' is not among x, y"):
+        probability_of_improvement({"x": x, "y": y}, "z")
 
 
-def test_latex_table_structure_bold_and_escaping():
-    t = Table(
-        ["pick_place", "50% task", "mean", "IQM"],
-        ["camrl", "lambda2_0"],
-        [[1.5, 2.25], [3.0, 1.0], [2.0, 2.0], [0.5, 0.75]],
-        [[0.1, 0.2], [0.3, NAN], [0.4, 0.5], [NAN, NAN]],
-        name="success",
-        caption="Success rate (5 seeds, 100%).",
-        summary_rows=2,
-    )
-    lines = t.to_latex().splitlines()
-    assert lines[:6] == [
-        r"\begin{table*}",
-        r"\centering",
-        r"\scriptsize",
-        r"\caption{Success rate (5 seeds, 100\%).}",
-        r"\label{tab:success}",
-        r"\begin{tabular}{lcc}",
-    ]
-    assert lines[6:] == [
-        r"\toprule",
-        r" & camrl & lambda2\_0 \\",
-        r"\midrule",
-        r"pick\_place & 1.50 (0.10) & \textbf{2.25} (0.20) \\",
-        r"50\% task & \textbf{3.00} (0.30) & 1.00 \\",
-        r"\midrule",
-        r"mean & 2.00 (0.40) & 2.00 (0.50) \\",  # all equal: no bold
-        r"IQM & 0.50 & \textbf{0.75} \\",
-        r"\bottomrule",
-        r"\end{tabular}",
-        r"\end{table*}",
-    ]
-    assert t.to_latex(label="tab:x").count(r"\label{tab:x}") == 1
+def test_paired_difference_against_hand_computed_values():
+    # per-seed task means: x [.5, 1, 0], y [0, .5, 0] -> differences [.5, .5, 0], mean 1/3.
+    # A resample of three differences averages to 0 with probability 1/27 > 2.5% and to .5
+    # with probability 8/27: the 95% percentile interval is exactly [0, .5].
+    x = np.array([[1.0, 0.0], [1.0, 1.0], [0.0, 0.0]])
+    y = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 0.0]])
+    d = paired_difference(x, y, reps=2000)
+    assert d.point == pytest.approx(1 / 3)
+    assert (d.low, d.high) == (0.0, 0.5)
+    with pytest.raises(ValueError, match="same"):
+        paired_difference(x, y[:2])
 
 
-def test_csv_round_trip():
-    ret = Table(
-        ["reach-v3", "a,b", "mean"],
-        ["camrl", "sac"],
-        [[1.0 / 3.0, -2.5], [NAN, 1e9], [7.0, 0.1]],
-        [[0.1, 0.0], [NAN, 3.0], [NAN, 0.2]],
-        name="return",
-    )
-    suc = Table(
-        ["reach-v3", "IQM"],
-        ["camrl", "sac"],
-        [[1.0, 0.5], [0.75, 0.5]],
-        [[0.0, 0.5], [NAN, NAN]],
-        name="success",
-    )
-    text = tables_to_csv([ret, suc])
-    assert text.splitlines()[:3] == [
-        "metric,task,camrl,camrl_se,sac,sac_se",
-        "return,reach-v3,0.3333333333333333,0.1,-2.5,0.0",
-        'return,"a,b",,,1000000000.0,3.0',
-    ]
-    back = tables_from_csv(text)
-    assert [t.name for t in back] == ["return", "success"]
-    for original, read in zip([ret, suc], back):
-        assert read.rows == original.rows and read.columns == original.columns
-        np.testing.assert_array_equal(read.mean, original.mean)  # exact, NaN == NaN
-        np.testing.assert_array_equal(read.se, original.se)
-    assert ret.to_csv() == tables_to_csv([ret])
+def test_score_matrices_must_be_complete():
+    with pytest.raises(ValueError, match="'b' hold NaN"):
+        interval_estimates({"a": np.ones((2, 2)), "b": np.array([[1.0, NAN], [1.0, 1.0]])})
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        interval_estimates({"a": np.ones(3)})
 
 
-def test_csv_errors():
-    t1 = table([[1.0, 2.0]])
-    t2 = Table(["a"], ["x", "y"], [[1.0, 2.0]], [[0.0, 0.0]])
-    with pytest.raises(ValueError, match=r"columns \['x', 'y'\] and \['c0', 'c1'\] differ"):
-        tables_to_csv([t1, t2])
-    with pytest.raises(ValueError, match="not a results CSV"):
-        tables_from_csv("task,camrl_return\na,1\n")
+def test_performance_profiles_against_hand_computed_values():
+    x = np.array([[0.2, 0.8], [0.5, 1.0]])
+    profile = performance_profiles({"a": x}, [0.0, 0.5, 0.9], reps=100)["a"]
+    # fraction of the 4 scores above each threshold
+    assert [e.point for e in profile] == [1.0, 0.5, 0.25]
+    assert all(e.low <= e.point <= e.high for e in profile)
+
+
+def test_mean_curve_is_the_mean_over_seeds_with_a_band():
+    mean, low, high = mean_curve([[1.0, 2.0], [3.0, 4.0]], reps=200)
+    np.testing.assert_allclose(mean, [2.0, 3.0])
+    assert ((low >= [1.0, 2.0]) & (low <= mean) & (high >= mean) & (high <= [3.0, 4.0])).all()
+    one = mean_curve([[1.0, 2.0]], reps=50)
+    np.testing.assert_array_equal(one[1], one[2])  # one seed: no width
+
+
+def test_compare_columns_pairs_the_seeds_both_columns_have():
+    rng = np.random.default_rng(1)
+    a = {"success": rng.uniform(size=(3, 4)), "return": rng.normal(size=(3, 4))}
+    b = {"success": rng.uniform(size=(2, 4)), "return": rng.normal(size=(2, 4))}
+    c = compare_columns({"a": a, "b": b}, {"a": [0, 1, 2], "b": [2, 1]}, "success", "b", reps=100)
+    assert c.paired_seeds == {"a": [1, 2]}
+    # seed 1 is row 1 of a and row 1 of b; seed 2 row 2 of a and row 0 of b
+    expected = np.mean([a["return"][1].mean() - b["return"][1].mean(),
+                        a["return"][2].mean() - b["return"][0].mean()])  # fmt: skip
+    assert c.paired["a"]["return"].point == pytest.approx(expected)
+    assert set(c.paired["a"]) == {"success", "return"} and "b" not in c.paired
+    assert set(c.estimates["a"]) == {"IQM", "mean", "median", "optimality gap"}
+    returns = compare_columns({"a": a, "b": b}, {"a": [0, 1, 2], "b": [2, 1]}, "return", reps=50)
+    assert "optimality gap" not in returns.estimates["a"] and returns.paired == {}

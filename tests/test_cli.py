@@ -24,6 +24,8 @@ import run  # noqa: E402
         (["--epochs", "ten"], ["--epochs", "'ten'"]),
         (["--seed", "-1"], ["seed=-1"]),
         (["--batch-size", "0"], ["batch_size=0"]),
+        (["--eval-episodes", "0"], ["eval_episodes=0", "positive integer"]),
+        (["--final-eval-episodes", "0"], ["final_eval_episodes=0", "positive integer"]),
         (["--preset", "nope"], ["'nope'", "no_mode_switch", "lambda4_0"]),
         (["--prior", "mt99"], ["'mt99'", "mt10"]),
         (["--seeds", "0"], ["seeds=0"]),
@@ -71,20 +73,26 @@ def test_importing_the_package_does_not_start_jax():
 
 
 def test_compare_table_marks_the_best_and_reports_standard_errors(tmp_path):
-    import compare
     import numpy as np
+    import tables
 
-    results = {
-        "camrl": (np.array([[10.0, 1.0], [14.0, 3.0]]), np.array([[1.0, 0.0], [1.0, 0.0]])),
-        "sac": (np.array([[8.0, 5.0], [8.0, 7.0]]), np.array([[0.0, 1.0], [1.0, 1.0]])),
+    config = {"config": {"tasks": "mt3", "epochs": 2, "steps_per_epoch": 500}}
+    runs = {
+        name: tables.Runs(["a", "b"], np.array(ret), np.array(suc), config, [], [0, 1], [50] * 2)
+        for name, ret, suc in (
+            ("camrl", [[10.0, 1.0], [14.0, 3.0]], [[1.0, 0.0], [1.0, 0.0]]),
+            ("sac", [[8.0, 5.0], [8.0, 7.0]], [[0.0, 1.0], [1.0, 1.0]]),
+        )
     }
-    text = compare.algorithm_table(tmp_path, ["a", "b"], results, "test budget", "metaworld")
+    text = tables.algorithm_table(tmp_path, runs, "metaworld", baseline="sac", reps=50)
     # task a: camrl 12 (se 2 / sqrt 2 * sqrt 2 = 2) beats sac 8 (0); task b: sac 6 (1) wins
     assert "| a | **12.0 (2.0)** | 8.0 (0.0) |" in text
     assert "| b | 2.0 (1.0) | **6.0 (1.0)** |" in text
     # success rates are marked too; mean over tasks per seed: camrl [.5, .5], sac [.5, 1]
     assert "| a | **1.00 (0.00)** | 0.50 (0.50) |" in text
     assert "| mean | 0.50 (0.00) | **0.75 (0.25)** |" in text
+    # paired success differences [0, -.5] -> -0.25; returns [(5.5 - 6.5), (8.5 - 7.5)] -> 0
+    assert "| -0.25 [-0.50, 0.00] | 0.0 [-1.0, 1.0] |" in text
     csv_header = (tmp_path / "compare.csv").read_text().splitlines()[0]
     assert csv_header == "metric,task,camrl,camrl_se,sac,sac_se"
     assert (tmp_path / "compare.tex").read_text().count(r"\begin{tabular}{lcc}") == 2

@@ -81,6 +81,6 @@ def test_brax_suites_train_on_device_by_default():
     env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
     trainer = make_trainer(cfg(algo="sac"), env)
     assert isinstance(trainer, OnDeviceTrainer)
-    returns, _ = trainer.evaluate()
+    returns, _ = trainer.evaluate(1)
     assert returns.shape == (10,) and np.isfinite(returns).all()
     assert type(make_trainer(cfg(algo="sac", on_device=False), env)) is Trainer

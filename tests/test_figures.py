@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ pytest.importorskip("matplotlib")
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
+import camrl_figures  # noqa: E402
 import figures  # noqa: E402
 
 from camrl_jax import soft_rank  # noqa: E402
@@ -75,13 +77,21 @@ def write_run(path: Path, seed: int, algo: str = "camrl", epochs: int = 8, names
     """A run directory with `config.json` and `metrics.jsonl`; evaluation every 2nd epoch."""
     rng = np.random.default_rng(seed)
     path.mkdir(parents=True)
-    config = {"config": {"algo": algo, "seed": seed, "camrl": {"warmup_epochs": 2}}}
+    settings = {"tasks": "mt10", "algo": algo, "seed": seed, "camrl": {"warmup_epochs": 2}}
+    config = {"config": settings}
     (path / "config.json").write_text(json.dumps({**config, "task_names": list(names)}))
     lines = []
     for epoch in range(epochs):
         record = camrl_record(rng, epoch, len(names), evaluate=epoch % 2 == 1)
         if algo == "sac":
-            keep = ("epoch", "train_return", "actor_loss", "env_steps", "eval_return")
+            keep = (
+                "epoch",
+                "train_return",
+                "actor_loss",
+                "env_steps",
+                "eval_return",
+                "eval_success",
+            )
             record = {k: v for k, v in record.items() if k in keep} | {"mode": "parallel"}
         lines.append(json.dumps(record))
     (path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
@@ -103,7 +113,7 @@ def seeds(tmp_path):
 
 def test_make_figures_writes_every_png_from_the_records(seeds, tmp_path):
     paths = figures.make_figures(seeds, tmp_path / "figs")
-    assert set(paths) == {"rewards", "transfer_rank", "i_mul", "frank_wolfe", "soft_rank"}
+    assert set(paths) == {"curves", "rewards", "success", "transfer_rank", "i_mul", "frank_wolfe"}
     for path in paths.values():
         assert path.parent == tmp_path / "figs" and path.read_bytes()[:8] == PNG
 
@@ -173,7 +183,7 @@ def test_i_mul_curves_are_the_recorded_terms_and_modes(seeds, tmp_path):
     np.testing.assert_allclose(result["i_mul"], [r["i_mul"] for r in recs])
     np.testing.assert_allclose(result["terms"], [r["i_mul_terms"] for r in recs])
     np.testing.assert_array_equal(np.flatnonzero(result["curriculum"]), CURRICULUM)
-    assert figures._spans(np.arange(8), result["curriculum"]) == [(2.5, 1.0), (4.5, 2.0)]
+    assert camrl_figures._spans(np.arange(8), result["curriculum"]) == [(2.5, 1.0), (4.5, 2.0)]
 
 
 def test_frank_wolfe_arrays_are_recorded_positions(seeds, tmp_path):
@@ -197,9 +207,10 @@ def test_frank_wolfe_arrays_are_recorded_positions(seeds, tmp_path):
 def test_sac_run_skips_the_camrl_figures(tmp_path, capsys):
     run = write_run(tmp_path / "sac", 0, algo="sac")
     paths = figures.make_figures([run], tmp_path / "figs")
-    assert set(paths) == {"rewards", "soft_rank"}
+    assert set(paths) == {"curves", "rewards", "success"}
     assert "sac run has no CAMRL records" in capsys.readouterr().out
-    assert sorted(p.name for p in (tmp_path / "figs").iterdir()) == ["rewards.png", "soft_rank.png"]
+    names = sorted(p.name for p in (tmp_path / "figs").iterdir())
+    assert names == ["curves.png", "rewards.png", "success.png"]
 
 
 def test_soft_rank_curves_come_from_soft_rank(tmp_path):
@@ -222,6 +233,65 @@ def test_cli_writes_to_the_first_run_by_default(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "no curriculum epoch" in out
     names = sorted(p.name for p in (run / "figures").iterdir())
-    assert names == ["i_mul.png", "rewards.png", "soft_rank.png", "transfer_rank.png"]
+    assert names == ["curves.png", "i_mul.png", "rewards.png", "success.png", "transfer_rank.png"]
     with pytest.raises(SystemExit):
         figures.main([str(tmp_path / "missing")])
+
+
+def test_summary_curves_are_task_means_with_a_band_over_seeds(seeds, tmp_path):
+    curves = figures.summary_curves(seeds, tmp_path / "c.png")
+    assert (tmp_path / "c.png").read_bytes()[:8] == PNG
+    assert set(curves) == {"eval_success", "eval_return", "train_return"}
+    runs = [records(s) for s in seeds]
+    evals = as_float([[r["eval_return"] for r in rs if "eval_return" in r] for rs in runs])
+    c = curves["eval_return"]
+    np.testing.assert_array_equal(c["epochs"], [1, 3, 5, 7])
+    np.testing.assert_allclose(c["mean"], evals.mean(axis=2).mean(axis=0))  # tasks, then seeds
+    per_seed = evals.mean(axis=2)
+    assert (c["low"] >= per_seed.min(axis=0) - 1e-9).all() and (c["low"] <= c["mean"]).all()
+    assert (c["high"] <= per_seed.max(axis=0) + 1e-9).all() and (c["high"] >= c["mean"]).all()
+    # training returns with nulls: each point's task mean over the tasks that have a value
+    train = as_float([[r["train_return"] for r in rs] for rs in runs])
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        per_seed = np.nanmean(train, axis=2)
+    ok = np.isfinite(per_seed).all(axis=0)
+    np.testing.assert_allclose(curves["train_return"]["mean"], per_seed[:, ok].mean(axis=0))
+
+
+def test_runs_of_other_settings_are_refused_with_one_line(tmp_path, capsys):
+    sac = write_run(tmp_path / "sac", 0, algo="sac")
+    mtsac = write_run(tmp_path / "mtsac", 0, algo="mtsac")
+    assert figures.main([str(sac), str(mtsac)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: ")
+    assert "differ in algo: 'sac' against 'mtsac'" in err
+    assert not (sac / "figures").exists() and not (mtsac / "figures").exists()
+    with pytest.raises(figures.FigureError, match="algo"):
+        figures.make_figures([sac, mtsac], tmp_path / "figs")
+
+
+def test_several_seeds_are_drawn_into_a_directory_of_their_own(seeds, tmp_path, capsys):
+    assert figures.main([str(s) for s in seeds[:2]]) == 0
+    (group,) = [p for p in tmp_path.iterdir() if p.name.startswith("figures-2-runs-")]
+    assert group == figures.group_figure_dir(seeds[:2])
+    assert (group / "curves.png").exists() and (group / "rewards.png").exists()
+    assert (group / "runs.txt").read_text().split() == [str(s) for s in seeds[:2]]
+    assert not any((s / "figures").exists() for s in seeds)  # no run's own figures touched
+    assert figures.group_figure_dir(seeds[1:]) != group  # another set of runs, another folder
+
+
+def test_comparison_figures(tmp_path):
+    dirs = {
+        "camrl": [write_run(tmp_path / "camrl" / f"seed{s}", s) for s in range(2)],
+        "sac": [write_run(tmp_path / "sac" / f"seed{s}", s + 5, algo="sac") for s in range(2)],
+    }
+    paths = figures.comparison_figures(dirs, tmp_path / "figs", reps=50, band_reps=50)
+    assert set(paths) == {"comparison_curves", "interval_estimates", "performance_profile"}
+    for path in paths.values():
+        assert path.parent == tmp_path / "figs" and path.read_bytes()[:8] == PNG
+
+
+def test_soft_rank_is_the_paper_figure_command(tmp_path, capsys):
+    assert figures.main(["--soft-rank", "--out", str(tmp_path / "paper")]) == 0
+    assert (tmp_path / "paper" / "soft_rank.png").read_bytes()[:8] == PNG

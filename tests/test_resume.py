@@ -251,6 +251,7 @@ def test_sigkilled_sync_metaworld_run_resumes_exactly(tmp_path):
         replay_capacity=300,
         eval_every=2,
         eval_episodes=1,
+        final_eval_episodes=1,
         ckpt_every=1,
         camrl=dict(warmup_epochs=1, fw_iters=2, mutual_pairs=1, mutual_horizon=20),
     )

@@ -20,12 +20,20 @@ def records(run_dir):
     return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path):
+@pytest.fixture
+def no_evaluation(monkeypatch):
+    """Skip the evaluation episodes of a run (its records then hold zeros): these suites'
+    episodes run for thousands of steps; `evaluate` itself is tested on every adapter."""
+    skip = lambda env, policy, episodes: (np.zeros(env.num_tasks), np.zeros(env.num_tasks))
+    monkeypatch.setattr("camrl_jax.train.evaluate", skip)
+
+
+def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path, no_evaluation):
     """Discrete SAC under CAMRL's curriculum mode on three of the MiniGrid tasks with MRCL
     (every op dispatches alone here: nine would take minutes): the epoch trains each task
     alone, masked actions never reach Dynamic-Obstacles (its adapter raises on one), and the
-    teacher's state is logged. No evaluation: the hardest variants run up to 2560 steps, far
-    too slow with jit disabled (the adapter tests cover evaluation)."""
+    teacher's state is logged. Evaluation is skipped: the hardest variants run up to 2560
+    steps, far too slow with jit disabled (the adapter tests cover evaluation)."""
     tasks = tuple(MINIGRID9_TASKS[i] for i in (1, 2, 3))  # DoorKey, Dynamic-Obstacles, Empty
     env = MiniGridTaskEnv(tasks, seed=0, curriculum="mrcl")
     camrl = CAMRLConfig(
@@ -37,7 +45,6 @@ def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path):
         camrl=camrl,
         steps_per_epoch=2,
         update_every=2,
-        eval_episodes=0,
         out=str(tmp_path / "mg"),
     )
     run = records(train(cfg, env=env))
@@ -48,9 +55,9 @@ def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path):
     assert np.isfinite(run[1]["actor_loss"]).all()
 
 
-def test_atari_sac_run_with_the_conv_torso(tmp_path):
-    """Discrete SAC with the paper's conv torso on the ten games (skipped without ale-py). No
-    evaluation: an Atari episode may last 27000 steps."""
+def test_atari_sac_run_with_the_conv_torso(tmp_path, no_evaluation):
+    """Discrete SAC with the paper's conv torso on the ten games (skipped without ale-py).
+    Evaluation is skipped: an Atari episode may last 27000 steps."""
     pytest.importorskip("ale_py")
     cfg = tiny_train_config(
         tasks="atari10",
@@ -58,7 +65,6 @@ def test_atari_sac_run_with_the_conv_torso(tmp_path):
         steps_per_epoch=2,
         update_every=2,
         epochs=1,
-        eval_episodes=0,
         out=str(tmp_path / "atari"),
     )
     run = records(train(cfg))

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -14,21 +15,27 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 import compare  # noqa: E402
+import rliable.metrics as rl_metrics  # noqa: E402
 import tables  # noqa: E402
 
-from camrl_jax.aggregate import tables_from_csv  # noqa: E402
 from camrl_jax.envs.registry import TASK_SETS  # noqa: E402
+from camrl_jax.logging import to_jsonable  # noqa: E402
+from camrl_jax.table import tables_from_csv  # noqa: E402
 
 MT3 = list(TASK_SETS["mt3"].tasks)
+FEW_REPS = ["--bootstrap-reps", "50"]  # the bootstrap's cost is what a test of tables pays
 
 
-def write_run(run_dir: Path, evals, tasks="mt3", epochs=2, written=None):
+def write_run(run_dir: Path, evals, tasks="mt3", epochs=2, written=None, seed=None):
     """A run of `epochs` epochs with its first `written` (default all) epoch records; the
-    evaluations `evals[i] = (returns [T], success [T])` are at the last written epochs."""
+    evaluations `evals[i] = (returns [T], success [T])` are at the last written epochs (the
+    last one of 50 episodes, earlier ones of 10). The seed defaults to the directory's."""
     names = list(TASK_SETS[tasks].tasks)
     written = epochs if written is None else written
     run_dir.mkdir(parents=True)
+    seed = int(run_dir.name[4:] or 0) if seed is None else seed
     config = {"tasks": tasks, "algo": "sac", "epochs": epochs, "steps_per_epoch": 500}
+    config |= {"prefill": 5000, "seed": seed}
     (run_dir / "config.json").write_text(json.dumps({"config": config, "task_names": names}))
     at = {written - len(evals) + i: e for i, e in enumerate(evals)}
     records = []
@@ -36,6 +43,7 @@ def write_run(run_dir: Path, evals, tasks="mt3", epochs=2, written=None):
         record = {"epoch": epoch, "train_return": [0.0] * len(names)}
         if epoch in at:
             record["eval_return"], record["eval_success"] = at[epoch]
+            record["eval_episodes"] = 50 if epoch == epochs - 1 else 10
         records.append(record)
     (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records))
 
@@ -92,10 +100,18 @@ def test_load_group_needs_config_json(compare_dir):
         tables.load_group(compare_dir / "sac", range(2))
 
 
+PROTOCOL = (
+    "Budget: 1,000 env steps per task (2 epochs x 500, after 5,000 random prefill steps); "
+    "2 seed(s); final evaluation: 50 deterministic episodes per task. With fewer than 3 seeds "
+    "no claim of a difference is possible."
+)
+
+
 def test_rebuild_from_a_compare_directory(compare_dir, capsys):
-    assert tables.main([str(compare_dir)]) == 0
+    assert tables.main([str(compare_dir), "--baseline", "sac", "--bootstrap-reps", "200"]) == 0
     md = (compare_dir / "compare.md").read_text()
-    assert md.startswith("# Comparison (mt3, 2 epochs x 500 steps per task, 2 seed(s))\n")
+    assert md.startswith("# Comparison: mt3\n")
+    assert md.count(PROTOCOL) == 3  # both per-task tables and the aggregates
     # columns in name order; reach: camrl [8, 8] -> 8 (0), sac [10, 14] -> 12 (2)
     assert "| task | camrl | sac |" in md
     assert "| reach-v3 | 8.0 (0.0) | **12.0 (2.0)** |" in md
@@ -105,37 +121,82 @@ def test_rebuild_from_a_compare_directory(compare_dir, capsys):
     assert "| button-press-topdown-v3 | **6.0 (0.0)** | 5.0 (0.0) |" in md
     # per-seed means over tasks: camrl [6, 20/3] -> 6.33 (0.33); sac [5, 7] -> 6 (1)
     assert "| mean | **6.3 (0.3)** | 6.0 (1.0) |" in md
-    # success per-seed means: camrl [2/3, 1] -> 0.83 (0.17); sac [1/3, 2/3] -> 0.50 (0.17);
-    # with S=2 nothing is trimmed, so the IQM is the mean
+    # success per-seed means: camrl [2/3, 1] -> 0.83 (0.17); sac [1/3, 2/3] -> 0.50 (0.17)
     assert "| mean | **0.83 (0.17)** | 0.50 (0.17) |" in md
-    assert "| IQM | **0.83** | 0.50 |" in md
+    # the aggregates of the 2 x 3 success matrices: camrl's six values 0, 1, 1, 1, 1, 1 ->
+    # IQM drops one value each end -> 1; sac's 1, 0, 0, 1, 0, 1 -> (0 + 0 + 1 + 1) / 4 = .5.
+    # Paired per-seed differences of the task means: success [1/3, 1/3], return [1, -1/3].
+    lines = md.splitlines()
+    assert (
+        "| algorithm | IQM | mean | median | optimality gap | P(X > sac) | success − sac | "
+        "return − sac |"
+    ) in lines
+    camrl = next(x for x in lines if x.startswith("| camrl | 1.00 ["))
+    assert "| 0.83 [" in camrl and "| 0.33 [0.33, 0.33] | 0.3 [-0.3, 1.0] |" in camrl
+    sac = next(x for x in lines if x.startswith("| sac | 0.50 ["))
+    assert sac.endswith("| – | – | – |")  # the baseline has no comparison
     back = tables_from_csv((compare_dir / "compare.csv").read_text())
     assert [t.name for t in back] == ["return", "success"]
-    assert back[0].rows == (*MT3, "mean") and back[1].rows == (*MT3, "mean", "IQM")
+    assert back[0].rows == (*MT3, "mean") and back[1].rows == (*MT3, "mean")
     np.testing.assert_allclose(back[0].mean[-1], [19 / 3, 6.0])
     tex = (compare_dir / "compare.tex").read_text()
-    assert r"\label{tab:compare-return}" in tex and r"\label{tab:compare-success}" in tex
+    assert r"\label{tab:compare-return}" in tex and r"\label{tab:compare-aggregates}" in tex
     assert r"reach-v3 & 8.0 (0.0) & \textbf{12.0} (2.0) \\" in tex
-    assert "Budget: mt3, 2 epochs x 500 steps per task, 2 seed(s)." in tex
-    # the ablation: presets in PRESETS order (default first), from camrl-<preset>/
+    assert "Budget: 1,000 env steps per task" in tex
+    scores = json.loads((compare_dir / "compare-scores.json").read_text())
+    assert scores["score"] == "success" and scores["tasks"] == MT3
+    assert scores["columns"]["sac"]["success"] == [[1.0, 0.0, 0.0], [1.0, 0.0, 1.0]]
+    assert scores["columns"]["sac"]["seeds"] == [0, 1]
+    assert "camrl,IQM (success),1.0," in (compare_dir / "compare-aggregates.csv").read_text()
+    # the ablation: presets in PRESETS order (default first), from camrl-<preset>/, against
+    # the default preset
     ablation = (compare_dir / "ablation.md").read_text()
-    assert ablation.startswith("# CAMRL ablation presets (mt3, ")
-    assert "| task | default | c0 |" in ablation
+    assert ablation.startswith("# CAMRL ablation presets: mt3\n")
+    assert "| task | default | c0 |" in ablation and "P(X > default)" in ablation
     assert "| reach-v3 | **8.0 (0.0)** | 2.0 (1.0) |" in ablation
     assert (compare_dir / "ablation.csv").exists() and (compare_dir / "ablation.tex").exists()
     out = capsys.readouterr()
     assert out.err == "" and "# CAMRL ablation presets" in out.out
 
 
+def test_the_iqm_equals_rliables_on_the_written_score_matrix(compare_dir):
+    tables.rebuild(compare_dir, reps=100)
+    scores = json.loads((compare_dir / "compare-scores.json").read_text())
+    rows = (compare_dir / "compare-aggregates.csv").read_text().splitlines()
+    for column in ("camrl", "sac"):
+        matrix = np.array(scores["columns"][column]["success"])
+        iqm = next(r for r in rows if r.startswith(f"{column},IQM (success),"))
+        assert float(iqm.split(",")[2]) == rl_metrics.aggregate_iqm(matrix)
+
+
+def runs_of(names, returns, success, seeds=(0, 1)) -> tables.Runs:
+    config = {"config": {"epochs": 2, "steps_per_epoch": 500}}
+    return tables.Runs(list(names), returns, success, config, [], list(seeds), [50, 50])
+
+
 def test_success_rows_only_for_suites_with_a_success_flag(tmp_path):
     names = list(TASK_SETS["cheetah-vel"].tasks)[:2]
-    results = {"sac": (np.ones((2, 2)), np.zeros((2, 2)))}
-    text = tables.algorithm_table(tmp_path, names, results)  # suite inferred: brax
-    assert "success" not in text and "IQM" not in text
+    runs = {"sac": runs_of(names, np.ones((2, 2)), np.zeros((2, 2)))}
+    text = tables.algorithm_table(tmp_path, runs, reps=50)  # suite inferred: brax
+    assert "success" not in text and "## Aggregates (return)" in text
+    assert "optimality gap" not in text
     grid = list(TASK_SETS["minigrid9"].tasks)[:2]
-    assert "| IQM | 0.00 |" in tables.algorithm_table(tmp_path, grid, results)
-    assert "IQM" in tables.algorithm_table(tmp_path, ["a", "b"], results, suite="metaworld")
-    assert "IQM" not in tables.algorithm_table(tmp_path, ["a", "b"], results)
+    runs = {"sac": runs_of(grid, np.ones((2, 2)), np.zeros((2, 2)))}
+    assert "## Aggregates (success)" in tables.algorithm_table(tmp_path, runs, reps=50)
+    runs = {"sac": runs_of(["a", "b"], np.ones((2, 2)), np.zeros((2, 2)))}
+    assert "success rate" in tables.algorithm_table(tmp_path, runs, "metaworld", reps=50)
+    assert "success rate" not in tables.algorithm_table(tmp_path, runs, reps=50)
+
+
+def test_protocol_text_states_budget_seeds_and_episodes():
+    config = {"epochs": 25, "steps_per_epoch": 500, "prefill": 0}
+    assert tables.protocol_text(config, 3, [50, 50, 50]) == (
+        "Budget: 12,500 env steps per task (25 epochs x 500); 3 seed(s); final evaluation: "
+        "50 deterministic episodes per task."
+    )
+    assert "fewer than 3 seeds" in tables.protocol_text(config, 2, [50])
+    assert "1-50 deterministic episodes" in tables.protocol_text(config, 3, [1, 50, None])
+    assert "episodes not recorded" in tables.protocol_text(config, 3, [None])
 
 
 def test_build_tables_checks_shapes():
@@ -149,7 +210,7 @@ def test_rebuild_notes_unfinished_and_skipped_runs(tmp_path, capsys):
     # seed1 is still running: 4 of 10 epochs written, the last one evaluated
     write_run(out / "sac" / "seed1", [([3.0] * 3, [1.0] * 3)], epochs=10, written=4)
     write_run(out / "sac" / "seed2", [], written=1)  # no evaluation yet
-    assert tables.main([str(out)]) == 0
+    assert tables.main([str(out), *FEW_REPS]) == 0
     err = capsys.readouterr().err.splitlines()
     assert len(err) == 2
     assert err[0].startswith("note: ") and err[0].endswith(
@@ -164,7 +225,7 @@ def test_rebuild_refuses_runs_of_different_tasks(tmp_path, capsys):
     out = tmp_path / "cmp"
     write_run(out / "sac" / "seed0", [([1.0] * 3, [0.0] * 3)])
     write_run(out / "camrl" / "seed0", [([1.0] * 10, [0.0] * 10)], tasks="mt10")
-    assert tables.main([str(out)]) == 2
+    assert tables.main([str(out), *FEW_REPS]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error: ")
     assert "sac has tasks ['reach-v3'" in err
@@ -175,7 +236,7 @@ def test_cli_errors_are_one_line_with_exit_code_2(tmp_path, capsys, make):
     out = tmp_path / "cmp"
     if make == "empty":
         out.mkdir()
-    assert tables.main([str(out)]) == 2
+    assert tables.main([str(out), *FEW_REPS]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("error: ")
     assert str(out) in err
@@ -184,7 +245,7 @@ def test_cli_errors_are_one_line_with_exit_code_2(tmp_path, capsys, make):
 def test_tables_command_line(compare_dir):
     (compare_dir / "compare.md").unlink(missing_ok=True)
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / "tables.py"), str(compare_dir)],
+        [sys.executable, str(ROOT / "experiments" / "tables.py"), str(compare_dir), *FEW_REPS],
         capture_output=True,
         text=True,
         timeout=120,
@@ -193,21 +254,74 @@ def test_tables_command_line(compare_dir):
     assert (compare_dir / "compare.md").exists() and "| IQM |" in proc.stdout
 
 
-def test_compare_reuses_finished_runs_and_writes_both_tables(compare_dir, monkeypatch, capsys):
+def write_planned(out: Path, argv: list[str], data: dict) -> dict:
+    """The runs `compare` plans for `argv`, written finished with the exact configurations it
+    asks for and the final evaluations `data[column][seed]`; returns the plan."""
+    plan = compare._plan(compare.parse_compare_args([*argv, "--out", str(out)]), out)
+    for (column, seed), (run_dir, cfg, _) in plan.items():
+        write_run(run_dir, [data[column][seed]], epochs=cfg.epochs)
+        document = json.loads((run_dir / "config.json").read_text())
+        document["config"] = to_jsonable(dataclasses.asdict(cfg))
+        (run_dir / "config.json").write_text(json.dumps(document))
+    return plan
+
+
+COMPARE_ARGV = ["--tasks", "mt3", "--algos", "sac,camrl", "--presets", "c0,default", "--seeds", "2"]
+
+
+def test_compare_reuses_runs_of_the_same_settings(tmp_path, monkeypatch, capsys):
     def no_training(*args, **kwargs):
         raise AssertionError(f"compare started a run: {args}")
 
+    out = tmp_path / "cmp"
+    finals = {
+        "sac": [([10.0, 0.0, 5.0], [1.0, 0.0, 0.0]), ([14.0, 2.0, 5.0], [1.0, 0.0, 1.0])],
+        "camrl": [([8.0, 4.0, 6.0], [0.0, 1.0, 1.0]), ([8.0, 6.0, 6.0], [1.0, 1.0, 1.0])],
+        "camrl-c0": [([1.0, 1.0, 1.0], [0.0, 0.0, 0.0]), ([3.0, 1.0, 1.0], [0.0, 0.0, 0.0])],
+        "camrl-default": [([8.0, 4.0, 6.0], [0.0, 1.0, 1.0]), ([8.0, 6.0, 6.0], [1.0, 1.0, 1.0])],
+    }
+    argv = [*COMPARE_ARGV, "--epochs", "2", "--bootstrap-reps", "100", "--no-figures"]
+    plan = write_planned(out, argv, finals)
+    assert {run_dir for run_dir, _, _ in plan.values()} == {
+        out / column / f"seed{s}" for column in finals for s in (0, 1)
+    }
     monkeypatch.setattr(compare.subprocess, "run", no_training)
-    argv = ["--tasks", "mt3", "--algos", "sac,camrl", "--presets", "c0,default", "--seeds", "2"]
-    assert compare.main([*argv, "--epochs", "2", "--out", str(compare_dir)]) == 0
+    assert compare.main([*argv, "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert printed.count("using the finished run") == 8
-    md = (compare_dir / "compare.md").read_text()
+    md = (out / "compare.md").read_text()
     # columns in --algos order
     assert "| task | sac | camrl |" in md and "| reach-v3 | **12.0 (2.0)** | 8.0 (0.0) |" in md
-    ablation = (compare_dir / "ablation.md").read_text()
+    ablation = (out / "ablation.md").read_text()
     assert "| task | c0 | default |" in ablation  # --presets order
-    assert "| IQM | 0.00 | **0.83** |" in ablation
+    assert "| mean | 0.00 (0.00) | **0.83 (0.17)** |" in ablation
+    assert (out / "compare-scores.csv").read_text().startswith("column,seed,task,return,success")
+
+
+def test_compare_trains_afresh_when_a_stored_run_has_other_settings(tmp_path, monkeypatch, capsys):
+    out, commands = tmp_path / "cmp", []
+    final = ([1.0] * 3, [0.0] * 3)
+    argv = ["--tasks", "mt3", "--algos", "sac", "--bootstrap-reps", "50", "--no-figures"]
+    write_planned(out, [*argv, "--epochs", "2"], {"sac": [final]})
+    before = (out / "sac" / "seed0" / "metrics.jsonl").read_bytes()
+
+    def record_run(cmd, **kwargs):
+        commands.append(cmd)
+        run_dir = Path(cmd[cmd.index("--out") + 1])
+        write_run(run_dir, [([5.0] * 3, [1.0] * 3)], epochs=3)
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(compare.subprocess, "run", record_run)
+    assert compare.main([*argv, "--epochs", "3", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert f"{out / 'sac' / 'seed0'} holds a run with other settings (epochs: 2 there, 3 here)" in (
+        printed
+    )
+    (command,) = commands
+    fresh = Path(command[command.index("--out") + 1])
+    assert fresh.parent.name.startswith("sac-") and fresh.name == "seed0"
+    assert (out / "sac" / "seed0" / "metrics.jsonl").read_bytes() == before  # left alone
+    assert "| reach-v3 | 5.0 (0.0) |" in (out / "compare.md").read_text()  # the fresh run
 
 
 @pytest.mark.parametrize(
@@ -242,6 +356,7 @@ def test_compare_distral_grid_runs_the_papers_nine_settings(tmp_path, monkeypatc
 
     monkeypatch.setattr(compare.subprocess, "run", record_run)
     argv = ["--tasks", "minigrid9", "--algos", "ac", "--distral-grid", "--curriculum", "mrcl"]
+    argv += [*FEW_REPS, "--no-figures"]
     assert compare.main([*argv, "--epochs", "2", "--out", str(tmp_path / "c")]) == 0
     assert len(commands) == 1 + 9
     assert all(cmd[cmd.index("--curriculum") + 1] == "mrcl" for cmd in commands)

@@ -263,6 +263,11 @@ class BraxTaskEnv(TaskEnv):
         self._key, rng = jax.random.split(self._key)
         return rng
 
+    def peek_reset(self) -> EnvState:
+        """The state `reset` would start, [T, ...] leaves, without consuming the reset key or
+        touching ``env_state`` (evaluation episodes run from it)."""
+        return self._reset(jax.random.split(self._key)[1])
+
     def reset(self) -> np.ndarray:
         self.env_state = self._reset(self._next_key())
         return np.array(self.env_state.obs)  # a writable host copy

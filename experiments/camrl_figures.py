@@ -1,0 +1,254 @@
+"""The paper's CAMRL figures, drawn from a CAMRL run's records (or, for Figure 2, computed):
+`transfer_rank` (B - I beside the mutual-evaluation rank matrix PR, Figure 4), `i_mul_curves`
+(I_mul and its three terms), `frank_wolfe_convergence` (objective and gap per Frank-Wolfe
+iteration, the appendix figure) and `soft_rank_curves` (the tanh rank function for several d,
+Figure 2). Every figure function writes one PNG and returns the arrays it plotted.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Patch
+from matplotlib.ticker import MaxNLocator
+from plots import STYLE, Run, as_array, integer_x, load_run, save, task_ticks
+
+from camrl_jax import soft_rank
+from camrl_jax.camrl.ranking import hard_rank
+
+TERM_LABELS = ("(i) exp(-n/a)", "(ii) exp(-b L_nor)", "(iii) fraction of outlying returns")
+
+
+# --- 2. B - I beside the performance-rank matrix PR ----------------------------------------
+def performance_rank(performance: np.ndarray) -> np.ndarray:
+    """The paper's PR (Sec. 5, "Analysis on the transfer matrix B"): each column `t` of
+    `p [T, T]` (row = policy s, column = task t) ranked from minimum to maximum over its
+    measured entries (1 = worst, ties share the average rank); NaN where `p` is not measured.
+    """
+    p = np.asarray(performance, float)
+    pr = np.full(p.shape, np.nan)
+    for t in range(p.shape[1]):
+        col = p[:, t]
+        ok = np.isfinite(col)
+        v = col[ok]
+        below = np.sum(v[None, :] < v[:, None], axis=1)
+        tied = np.sum(v[None, :] == v[:, None], axis=1) - 1
+        pr[ok, t] = 1.0 + below + 0.5 * tied
+    return pr
+
+
+def _camrl_record(run: Run, epoch: int | None) -> dict:
+    recs = [r for r in run.records if "transfer" in r]
+    if epoch is None:
+        return recs[-1]
+    for r in recs:
+        if r["epoch"] == epoch:
+            return r
+    raise ValueError(
+        f"epoch {epoch} is not in {run.path}: epochs {recs[0]['epoch']}..{recs[-1]['epoch']}"
+    )
+
+
+def _annotate(ax, image, matrix, text, size: int) -> None:
+    """Write `text(value)` in each finite cell, white on the dark half of the colour map."""
+    for (s, t), v in np.ndenumerate(matrix):
+        if np.isfinite(v):
+            color = "white" if image.norm(v) < 0.5 else "black"
+            ax.text(t, s, text(v), ha="center", va="center", fontsize=size, color=color)
+
+
+def transfer_rank(run, out: Path, epoch: int | None = None) -> dict:
+    """`B - I` beside `PR` at `epoch` (default: the last), rows = source task s (row of B,
+    policy of p), columns = target task t; unmeasured PR entries grey. Returns `epoch`,
+    `b_minus_i [T, T]`, `performance [T, T]` (NaN = not measured) and `pr [T, T]`."""
+    run = load_run(run)
+    rec = _camrl_record(run, epoch)
+    b_minus_i = as_array(rec["transfer"])
+    num = b_minus_i.shape[0]
+    b_minus_i -= np.eye(num)
+    perf = as_array(rec["performance"]) if "performance" in rec else np.full((num, num), np.nan)
+    pr = performance_rank(perf)
+    side = float(np.clip(0.42 * num + 3.0, 6.0, 15.0))
+    with plt.rc_context(STYLE):
+        fig, (ax_b, ax_p) = plt.subplots(1, 2, figsize=(2 * side + 1.5, side), layout="constrained")
+        cmap = matplotlib.colormaps["viridis"].with_extremes(bad="lightgrey")
+        im_b = ax_b.imshow(b_minus_i, cmap=cmap)
+        im_p = ax_p.imshow(np.ma.masked_invalid(pr), cmap=cmap, vmin=1, vmax=max(num - 1, 1.5))
+        fig.colorbar(im_b, ax=ax_b, shrink=0.8, label="B_st - I_st (transfer from s to t)")
+        bar = fig.colorbar(im_p, ax=ax_p, shrink=0.8, label="rank of p_st in column t (1 = worst)")
+        bar.locator = MaxNLocator(integer=True)
+        bar.update_ticks()
+        peak = np.max(np.abs(b_minus_i))
+        unit = 10.0 ** np.floor(np.log10(peak)) if peak > 0 else 1.0  # cell labels: 1 to 10
+        cells = (
+            (ax_b, im_b, b_minus_i, lambda v: f"{v / unit:.2f}"),
+            (ax_p, im_p, pr, "{:g}".format),
+        )
+        for ax, image, matrix, text in cells:
+            task_ticks(ax, run.task_names, num)
+            ax.set_xlabel("target task t")
+            ax.set_ylabel("source task s")
+            if num <= 12:
+                _annotate(ax, image, matrix, text, 10 if num <= 8 else 8)
+        ax_b.set_title(
+            "B - I (transfer matrix" + (f"; cells in units of {unit:g})" if num <= 12 else ")")
+        )
+        ax_p.set_title("PR: performance rank of mutual evaluation")
+        fig.legend(
+            handles=[Patch(color="lightgrey", label="PR: not measured")], loc="outside lower center"
+        )
+        fig.suptitle(f"Transfer matrix and mutual-evaluation ranks, epoch {rec['epoch']}")
+        save(fig, out)
+    return {"epoch": rec["epoch"], "b_minus_i": b_minus_i, "performance": perf, "pr": pr}
+
+
+# --- 3. I_mul and its terms ------------------------------------------------------------------
+def _spans(epochs: np.ndarray, flags: np.ndarray) -> list[tuple[float, float]]:
+    """`(start - 0.5, width)` of each run of consecutive epochs with `flags` set."""
+    spans, start = [], None
+    for k, (e, on) in enumerate(zip(epochs, flags)):
+        if on and start is None:
+            start = e
+        if start is not None and (not on or k == len(epochs) - 1 or epochs[k + 1] != e + 1):
+            end = e if on else epochs[k - 1]
+            spans.append((start - 0.5, end - start + 1.0))
+            start = None
+    return spans
+
+
+def i_mul_curves(run, out: Path) -> dict:
+    """`I_mul` and its three terms (SPEC section 3) over epochs, curriculum epochs shaded and
+    the end of the warm-up marked. Returns `epochs [E]`, `i_mul [E]`, `terms [E, 3]`,
+    `curriculum [E]` (bool)."""
+    run = load_run(run)
+    recs = [r for r in run.records if "i_mul" in r]
+    epochs = np.array([r["epoch"] for r in recs])
+    i_mul = as_array([r["i_mul"] for r in recs])
+    terms = as_array([r["i_mul_terms"] for r in recs]).reshape(len(recs), 3)
+    curriculum = np.array([r.get("mode") == "curriculum" for r in recs])
+    warmup = run.config.get("config", {}).get("camrl", {}).get("warmup_epochs")
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(11, 5.5), layout="constrained")
+        spans, whole_height = _spans(epochs, curriculum), ax.get_xaxis_transform()
+        ax.broken_barh(spans, (0, 1), transform=whole_height, color="tab:green", alpha=0.18)
+        ax.bar(0, 0, color="tab:green", alpha=0.18, label="curriculum epoch")  # legend entry
+        if warmup:
+            label = f"end of warm-up ({warmup} epochs)"
+            ax.axvline(warmup - 0.5, color="grey", linestyle=":", linewidth=1.5, label=label)
+        for k in range(3):
+            ax.plot(epochs, terms[:, k], color=f"C{k}", label=f"term {TERM_LABELS[k]}")
+        ax.plot(epochs, i_mul, color="black", linewidth=2.2, label="I_mul = mean of the terms")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("value")
+        integer_x(ax)
+        ax.grid(alpha=0.3)
+        fig.legend(loc="outside lower center", ncol=3)
+        fig.suptitle(
+            f"I_mul and its terms ({int(curriculum.sum())} of {len(recs)} epochs "
+            "in curriculum mode)"
+        )
+        save(fig, out)
+    return {"epochs": epochs, "i_mul": i_mul, "terms": terms, "curriculum": curriculum}
+
+
+# --- 4. Frank-Wolfe convergence --------------------------------------------------------------
+def _fw_panel(ax, values: np.ndarray, gaps: np.ndarray, title: str) -> list:
+    """One position: J per iteration (left axis), the gap on a log right axis; the lines."""
+    iters = np.arange(len(values))
+    (value_line,) = ax.plot(iters, values, marker="o", color="C0", label="objective J(b_k)")
+    ax.set(title=title, xticks=iters, xlabel="Frank-Wolfe iteration k")
+    ax.set_ylabel("J", color="C0")
+    ax.grid(alpha=0.3)
+    gap_ax = ax.twinx()
+    label = "gap <g_k, b_k - s_k> (right axis, log; 0 not drawn)"
+    positive = np.where(gaps > 0, gaps, np.nan)
+    (gap_line,) = gap_ax.plot(iters, positive, "s--", color="C3", label=label)
+    if np.any(gaps > 0):
+        gap_ax.set_yscale("log")
+    gap_ax.set_ylabel("gap", color="C3")
+    return [value_line, gap_line]
+
+
+def frank_wolfe_convergence(run, out: Path, max_positions: int = 8) -> dict:
+    """Objective `J(b_k)` and gap `<g_k, b_k - s_k>` (log scale) per Frank-Wolfe iteration,
+    one panel per curriculum position, up to `max_positions` spread evenly over the run.
+    Returns `epochs [P]`, `positions [P]` (0-based), `tasks [P]`, `values [P, M]`,
+    `gaps [P, M]`."""
+    run = load_run(run)
+    found = [(r["epoch"], i, p) for r in run.records for i, p in enumerate(r.get("positions", []))]
+    if not found:
+        raise ValueError(f"{run.path} has no curriculum epoch")
+    pick = np.unique(np.linspace(0, len(found) - 1, min(max_positions, len(found))).round())
+    chosen = [found[int(k)] for k in pick]
+    result = {
+        "epochs": np.array([e for e, _, _ in chosen]),
+        "positions": np.array([i for _, i, _ in chosen]),
+        "tasks": np.array([p["task"] for _, _, p in chosen]),
+        "values": as_array([p["values"] for _, _, p in chosen]),
+        "gaps": as_array([p["gaps"] for _, _, p in chosen]),
+    }
+    cols = min(len(chosen), 4)
+    rows = math.ceil(len(chosen) / cols)
+    with plt.rc_context(STYLE):
+        size = (4.6 * cols, 3.6 * rows + 1.0)
+        fig, axes = plt.subplots(rows, cols, figsize=size, squeeze=False, layout="constrained")
+        for ax in axes.flat[len(chosen) :]:
+            ax.set_visible(False)
+        for k, (e, i, p) in enumerate(chosen):
+            title = f"epoch {e}, position {i + 1}: {run.task_names[p['task']]}"
+            lines = _fw_panel(axes.flat[k], result["values"][k], result["gaps"][k], title)
+        fig.legend(handles=lines, loc="outside lower center", ncol=2)
+        fig.suptitle(f"Frank-Wolfe convergence, {len(chosen)} of {len(found)} curriculum positions")
+        save(fig, out)
+    return result
+
+
+# --- 5. the soft rank for several d ---------------------------------------------------------
+def soft_rank_curves(
+    out: Path,
+    ds=(1.0, 10.0, 100.0, 200.0),
+    others=(0.005, 0.015, 0.03, 0.04),
+    sweep=(-0.01, 0.06),
+    num: int = 401,
+) -> dict:
+    """Figure 2: `camrl_jax.soft_rank` of entry 0 of `[x, *others]` as `x` sweeps `sweep`, for
+    each `d`, beside the exact rank (`hard_rank`). The default `others` lie in the l1-ball of
+    radius 0.05 where the rows of B live. Returns `x [num]`, `ds [D]`, `soft [D, num]`,
+    `hard [num]`, `others [n]`."""
+    x = np.linspace(*sweep, num)
+    vectors = jnp.asarray(
+        np.column_stack([x, np.broadcast_to(others, (num, len(others)))]), jnp.float32
+    )
+    soft = np.stack(
+        [np.asarray(jax.vmap(lambda v, d=d: soft_rank(v, d))(vectors)[:, 0]) for d in ds]
+    )
+    hard = np.asarray(jax.vmap(hard_rank)(vectors)[:, 0])
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(9, 6), layout="constrained")
+        for k, d in enumerate(ds):
+            ax.plot(x, soft[k], color=f"C{k}", linewidth=2, label=f"soft rank, d = {d:g}")
+        ax.plot(x, hard, color="black", linewidth=1.2, label="exact rank (d → ∞)")
+        ax.vlines(
+            others,
+            0,
+            1,
+            transform=ax.get_xaxis_transform(),
+            color="grey",
+            linestyles="--",
+            linewidth=1,
+            label="values of the other entries",
+        )
+        ax.set_xlabel("value x of the swept entry")
+        ax.set_ylabel("rank of the swept entry (1 = largest)")
+        ax.set_yticks(range(1, len(others) + 2))
+        ax.grid(alpha=0.3)
+        fig.legend(loc="outside lower center", ncol=3)
+        fig.suptitle(f"Soft rank y = 1 + Σ σ_d(x_s - x) of one entry among {len(others) + 1}")
+        save(fig, out)
+    return {"x": x, "ds": np.asarray(ds), "soft": soft, "hard": hard, "others": np.asarray(others)}
