@@ -40,6 +40,12 @@ def assert_close(a, b):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=2e-4, atol=2e-5)
 
 
+def host_copy(x) -> np.ndarray:
+    """A host copy of an array leaf (typed PRNG keys as their key data)."""
+    typed_key = jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+    return np.array(jax.random.key_data(x) if typed_key else x)
+
+
 def pair(host_cls, device_cls, config):
     """A host-driven and an on-device trainer; the host one starts from the device one's
     prefilled buffer and env state (their prefills draw random actions differently)."""
@@ -81,6 +87,20 @@ def test_brax_suites_train_on_device_by_default():
     env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
     trainer = make_trainer(cfg(algo="sac"), env)
     assert isinstance(trainer, OnDeviceTrainer)
-    returns, _ = trainer.evaluate(1)
-    assert returns.shape == (10,) and np.isfinite(returns).all()
     assert type(make_trainer(cfg(algo="sac", on_device=False), env)) is Trainer
+
+
+def test_on_device_evaluation_equals_the_host_evaluation_and_leaves_training_alone():
+    host, device = pair(Trainer, OnDeviceTrainer, cfg(algo="sac"))
+    key, state = device.env._key, jax.tree.map(host_copy, device.env.env_state)
+    on_device = device.evaluate(2)
+    on_host = host.evaluate(2)
+    for a, b in zip(on_device, on_host):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
+    assert on_device[0].shape == (10,) and np.isfinite(on_device[0]).all()
+    # the training episodes continue where they were, with the same reset key
+    np.testing.assert_array_equal(jax.random.key_data(device.env._key), jax.random.key_data(key))
+    for x, y in zip(jax.tree.leaves(device.env.env_state), jax.tree.leaves(state)):
+        np.testing.assert_array_equal(host_copy(x), y)
+    np.testing.assert_array_equal(jax.random.key_data(host.env._key), jax.random.key_data(key))
+    np.testing.assert_allclose(host.obs, state.obs, rtol=1e-6)

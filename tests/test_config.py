@@ -1,0 +1,46 @@
+"""`camrl_jax.config`: the evaluation protocol's defaults and refusals, and how two configs
+are compared (checkpoint resumes, `make compare`'s run reuse, `make figures`' seed groups)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import pytest
+
+from camrl_jax.config import (
+    ABSENT,
+    CAMRLConfig,
+    ConfigError,
+    TrainConfig,
+    config_differences,
+    validate,
+)
+from camrl_jax.logging import to_jsonable
+
+
+def test_the_evaluation_protocol_of_spec_section_12():
+    cfg = TrainConfig()
+    assert (cfg.eval_every, cfg.eval_episodes, cfg.final_eval_episodes) == (10, 10, 50)
+    for field in ("eval_episodes", "final_eval_episodes"):
+        for bad in (0, -1, 2.5):
+            with pytest.raises(ConfigError, match=f"invalid {field}={bad!r}; it must be a pos"):
+                validate(cfg.replace(**{field: bad}))
+
+
+def test_config_differences_compare_as_config_json_stores_them():
+    cfg = TrainConfig(camrl=CAMRLConfig(a=math.inf))
+    stored = json.loads(json.dumps(to_jsonable(dataclasses.asdict(cfg))))  # inf -> null
+    assert stored["camrl"]["a"] is None
+    assert config_differences(stored, cfg) == []
+    other = cfg.replace(epochs=3, final_eval_episodes=7)
+    assert config_differences(cfg, other) == [
+        ("epochs", 150, 3),
+        ("final_eval_episodes", 50, 7),
+    ]
+    assert config_differences(cfg, other, ignore=("epochs",)) == [("final_eval_episodes", 50, 7)]
+    assert config_differences({"a": 1}, {"a": 1.0}) == []  # numbers compare by value
+    assert config_differences({"a": 1}, {"a": True}) == [("a", 1, True)]
+    older = {k: v for k, v in stored.items() if k != "final_eval_episodes"}  # an older run
+    assert config_differences(older, cfg) == [("final_eval_episodes", ABSENT, 50)]
