@@ -65,6 +65,7 @@ def main(argv=None) -> int:
                 epochs=args.epochs,
                 eval_every=args.eval_every,
                 eval_episodes=args.eval_episodes,
+                final_eval_episodes=args.eval_episodes,  # one curve, one protocol
                 seed=args.seed,
                 out=str(run_dir),
                 progress=False,
