@@ -62,12 +62,8 @@ METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_los
 # Config fields a resumed run may change (the rest must equal the checkpoint's).
 RESUMABLE_FIELDS = ("epochs", "out", "progress", "ckpt_every", "devices")
 CKPT_SECONDS = 600.0  # `ckpt_every=0`: checkpoint after the first epoch this long after the last
-WALL_CLOCK_FIELDS = (
-    "time",
-    "wall_time",
-    "env_steps_per_s",
-    "eval_time",
-)  # differ between identical runs
+# Record fields that differ between identical runs.
+WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
 # What a multi-process run supports: the parallel-mode trainer on host-stepped suites whose
 # tasks can be built apart (CAMRL's curriculum mode and the on-policy loop run in one process).
 MULTI_PROCESS_SUITES = ("metaworld", "atari")

@@ -15,7 +15,7 @@ from conftest import FakeTaskEnv, tiny_train_config
 
 from camrl_jax.checkpoint import Checkpointer
 from camrl_jax.config import ALGOS, ACConfig, ConfigError, validate
-from camrl_jax.train import make_trainer, train
+from camrl_jax.train import WALL_CLOCK_FIELDS, make_trainer, train
 
 BASELINES = tuple(a for a in ALGOS if a not in ("camrl", "sac"))
 RESUMED = ("ac", "pcgrad", "distral")  # their short runs are in the resume test
@@ -58,8 +58,9 @@ def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
     cut = tmp_path / "cut"
     train(tiny(algo, epochs=1, out=str(cut)), env=FakeTaskEnv())
     train(tiny(algo, epochs=2, out=str(cut)), env=FakeTaskEnv())
-    drop = ("time", "wall_time", "env_steps_per_s")
-    strip = lambda records: [{k: v for k, v in r.items() if k not in drop} for r in records]
+    strip = lambda records: [
+        {k: v for k, v in r.items() if k not in WALL_CLOCK_FIELDS} for r in records
+    ]
     assert strip(read_metrics(cut)) == strip(read_metrics(full))
     like = make_trainer(tiny(algo, epochs=2), FakeTaskEnv()).checkpoint_arrays()
     with Checkpointer(full) as a, Checkpointer(cut) as b:

@@ -97,6 +97,7 @@ def records(run_dir):
 
 def test_a_run_trains_alike_with_and_without_its_evaluations(tmp_path):
     often = dict(eval_every=1, eval_episodes=2, final_eval_episodes=3, epochs=2)
+    often |= dict(steps_per_epoch=4, prefill=8)  # one update call per epoch
     evaluated = records(train(tiny_train_config(out=str(tmp_path / "a"), **often), FakeTaskEnv()))
     rarely = dict(often, eval_every=100)
     final_only = records(train(tiny_train_config(out=str(tmp_path / "b"), **rarely), FakeTaskEnv()))
