@@ -251,13 +251,18 @@ def main(argv=None) -> int:
 
 
 def _figures(dirs: dict, out: Path, reps: int) -> None:
-    """experiments/figures.py's comparison figures; a failure to draw them is reported and
-    leaves the runs and tables as written."""
+    """experiments/figures.py's comparison figures into `out`, and each column's seed-group
+    figures into its own `figures/` (its runs drew theirs); a failure to draw them is reported
+    and leaves the runs and tables as written."""
     try:
-        from figures import comparison_figures
+        from figures import comparison_figures, make_figures
 
         for name, path in comparison_figures(dirs, out, reps=reps).items():
             print(f"figure {name}: {path}")
+        for paths in dirs.values():
+            if len(paths) > 1:
+                make_figures(paths, Path(paths[0]).parent / "figures")
+        print(f"seed-group figures in {out.parent}/<column>/figures/")
     except Exception as e:  # the runs are complete; never lose them over a plot
         print(f"warning: figures not drawn ({type(e).__name__}: {e})", file=sys.stderr)
 

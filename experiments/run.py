@@ -190,8 +190,10 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     if not args.no_figures and distributed.is_main():
-        out = run_dirs[0] if len(run_dirs) == 1 else run_dirs[0].parent
-        _figures(run_dirs, out / "figures")
+        for run_dir in run_dirs:  # each run's own, then the seeds' together in <out>/figures
+            _figures([run_dir], run_dir / "figures")
+        if len(run_dirs) > 1:
+            _figures(run_dirs, run_dirs[0].parent / "figures")
     return 0
 
 
@@ -238,8 +240,8 @@ def latest_run(cfg, seeds: int) -> Path:
 
 
 def _figures(run_dirs, out) -> None:
-    """The figures (experiments/figures.py) of the run (or of its seeds together) into `out`;
-    a failure to draw them is reported and leaves the runs as written."""
+    """The figures (experiments/figures.py) of a run, or of seeds together, into `out`; a
+    failure to draw them is reported and leaves the runs as written."""
     try:
         from figures import make_figures
 
