@@ -168,12 +168,10 @@ def protocol_text(config: dict, seeds: int, eval_episodes) -> str:
     else:
         budget = "an unknown number of env steps per task"
     shown = sorted({e for e in eval_episodes if e is not None})
-    episodes = (
-        "episodes not recorded"
-        if not shown
-        else f"{'-'.join(map(str, (shown[0], shown[-1]) if len(shown) > 1 else shown))} "
-        "deterministic episodes per task"
-    )
+    episodes = "episodes not recorded"
+    if shown:
+        span = f"{shown[0]}" if len(shown) == 1 else f"{shown[0]}-{shown[-1]}"
+        episodes = f"{span} deterministic episodes per task"
     text = f"Budget: {budget}; {seeds} seed(s); final evaluation: {episodes}."
     if seeds < 3:
         text += " With fewer than 3 seeds no claim of a difference is possible."
