@@ -29,7 +29,8 @@ def write_results(run_dir: Path, task_names, record: dict) -> None:
         f"# Results after epoch {record['epoch'] + 1} ({record.get('env_steps', '?')} env steps "
         "per task)",
         "",
-        "Deterministic-policy evaluation.",
+        f"Deterministic-policy evaluation, {record.get('eval_episodes', '?')} episodes per task "
+        "(a success rate is the fraction of them that succeeded); one run, one seed.",
         "",
         "| task | mean return | success rate |",
         "| --- | ---: | ---: |",
