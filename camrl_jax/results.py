@@ -13,6 +13,10 @@ def _fmt(value: float, digits: int) -> str:
     return "n/a" if value is None or not math.isfinite(value) else f"{value:.{digits}f}"
 
 
+def _episodes(n) -> str:
+    return "an unrecorded number of episodes" if n is None else f"{n} episode{'s' * (n != 1)}"
+
+
 def write_results(run_dir: Path, task_names, record: dict) -> None:
     """Write `results.md` and `results.csv` from an epoch record holding `eval_return` and
     `eval_success` (`[T]` each), overwriting the previous table."""
@@ -29,7 +33,7 @@ def write_results(run_dir: Path, task_names, record: dict) -> None:
         f"# Results after epoch {record['epoch'] + 1} ({record.get('env_steps', '?')} env steps "
         "per task)",
         "",
-        f"Deterministic-policy evaluation, {record.get('eval_episodes', '?')} episodes per task "
+        f"Deterministic-policy evaluation, {_episodes(record.get('eval_episodes'))} per task "
         "(a success rate is the fraction of them that succeeded); one run, one seed.",
         "",
         "| task | mean return | success rate |",

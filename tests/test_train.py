@@ -34,7 +34,7 @@ def test_run_writes_the_run_directory(tmp_path):
     config = json.loads((run_dir / "config.json").read_text())
     assert config["task_names"] == ["fake-0", "fake-1", "fake-2"]
     table = (run_dir / "results.md").read_text()
-    assert "fake-2" in table and "success rate" in table and "1 episodes per task" in table
+    assert "fake-2" in table and "success rate" in table and "1 episode per task" in table
     assert len((run_dir / "results.csv").read_text().splitlines()) == 1 + 3 + 1
     assert list((run_dir / "tb").iterdir())
 
