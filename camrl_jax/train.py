@@ -256,15 +256,22 @@ class Trainer:
 
     # --- acting -------------------------------------------------------------------------------
     def _set_acting(self, state) -> None:
-        """Act with `state`'s policies from now on: its `acting_view`, on the acting device (all
-        T tasks: with several processes, gathered from every process)."""
+        """Act with `state`'s policies from now on (`_acting_copy`)."""
+        self._acting = self._acting_copy(state)
+
+    def _acting_copy(self, state, one_device: bool = False):
+        """`state`'s `acting_view` (all T tasks: with several processes, gathered from every
+        process) on the acting device; without one, on this process's first device if there
+        are several processes or `one_device`, else left on the task mesh. (On host devices a
+        policy split over the mesh costs more than it computes: MT10 on 2 CPU devices, 1.36 ms
+        a step against 0.05 ms on one.)"""
         view = self.agent.acting_view(state)
         if self.processes > 1:
-            device = self._acting_device or jax.local_devices()[0]
-            view = jax.device_put(distributed.fetch(view), device)
-        elif self._acting_device is not None:
-            view = jax.device_put(view, self._acting_device)
-        self._acting = view
+            view = distributed.fetch(view)
+        device = self._acting_device
+        if device is None and (self.processes > 1 or one_device):
+            device = jax.local_devices()[0]
+        return view if device is None else jax.device_put(view, device)
 
     def _all_rows(self, rows: np.ndarray) -> np.ndarray:
         """`[T, ...]` with this process's rows `[T_local, ...]` in place, zeros elsewhere (the
@@ -426,8 +433,8 @@ class Trainer:
         touched: the environments' state is saved before and restored after, so they continue
         where they were (a suite that cannot save its state, Atari, restarts them). The replay
         buffer never sees an evaluation step."""
-        self._set_acting(self.state)
-        policy = lambda obs: np.asarray(self._act_deterministic(self._acting, self._all_rows(obs)))[
+        acting = self._acting_copy(self.state, one_device=True)
+        policy = lambda obs: np.asarray(self._act_deterministic(acting, self._all_rows(obs)))[
             self.local
         ]
         training = self.env.get_state()
