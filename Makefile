@@ -13,6 +13,9 @@ OUT ?=
 ENVS ?=
 PRESET ?=
 PRIOR ?=
+KAPPA ?=
+RADIUS ?=
+OMEGA_THROUGH_ADAM ?=
 CURRICULUM ?=
 CKPT_EVERY ?=
 RESUME ?=
@@ -32,6 +35,8 @@ RUN ?=
 COMMON_ARGS = --tasks $(TASKS) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(OUT),--out $(OUT)) \
 	$(if $(ENVS),--envs $(ENVS)) $(if $(PRESET),--preset $(PRESET)) $(if $(PRIOR),--prior $(PRIOR)) \
 	$(if $(CURRICULUM),--curriculum $(CURRICULUM)) \
+	$(if $(KAPPA),--kappa $(KAPPA)) $(if $(RADIUS),--radius $(RADIUS)) \
+	$(if $(filter 1,$(OMEGA_THROUGH_ADAM)),--omega-through-adam) \
 	$(if $(EVAL_EPISODES),--eval-episodes $(EVAL_EPISODES)) \
 	$(if $(FINAL_EVAL_EPISODES),--final-eval-episodes $(FINAL_EVAL_EPISODES))
 EXPERIMENT_ARGS = $(COMMON_ARGS) --algo $(ALGO) $(if $(SEED),--seed $(SEED)) \

@@ -11,7 +11,9 @@ An `Agent` is a bundle of pure functions over one state pytree that holds all T 
 - `shard(state, mesh) -> state`: its placement on the task mesh (stacked `[T, ...]` states are
   split over it, shared networks are replicated);
 - `acting_view(state) -> state`: the state with only what `act` and `act_deterministic` read
-  (the other fields None): what the trainer copies to the acting device after each update.
+  (the other fields None): what the trainer copies to the acting device after each update;
+- `diagnostics(state, obs [T, M, o]) -> {name: [T]}` or None: per-task network health, recorded
+  every epoch (`sac_agent`: `actor_sq_norm`, `actor_dead_units`).
 
 `ALGO=sac` (`sac_agent`) is T independent SAC agents, stacked and vmapped. The baselines of
 `camrl_jax.baselines` implement the same interface; `make_agent` picks one by name. `ALGO=ac`
@@ -25,6 +27,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 from camrl_jax.config import ConfigError, TrainConfig
 from camrl_jax.sac import SAC, make_multitask_update, make_sac
@@ -43,6 +46,7 @@ class Agent(NamedTuple):
     make_update: Callable
     shard: Callable = shard_tasks
     acting_view: Callable = lambda state: state
+    diagnostics: Callable | None = None
 
 
 def keep_fields(*names: str) -> Callable:
@@ -72,10 +76,25 @@ def sac_agent(sac: SAC) -> Agent:
     def make_update(batch_size: int, num_updates: int):
         return make_multitask_update(sac, batch_size, num_updates)
 
+    def diagnostics(state, obs):
+        """`actor_sq_norm [T]`: `||w_t||^2` of each actor; `actor_dead_units [T]`: the fraction
+        of its first hidden layer's ReLU units that are zero on every state of `obs [T, M, o]`."""
+        pre = jax.vmap(sac.first_hidden)(state.actor_params, obs)  # [T, M, H]
+        return {
+            "actor_sq_norm": actor_sq_norms(state.actor_params),
+            "actor_dead_units": jnp.mean(jnp.all(pre <= 0.0, axis=1), axis=-1),
+        }
+
     return Agent(
         sac.init_stacked, act, act_deterministic, make_update, shard_tasks,
-        keep_fields(*POLICY_FIELDS),
+        keep_fields(*POLICY_FIELDS), diagnostics,
     )  # fmt: skip
+
+
+def actor_sq_norms(stacked_params) -> jax.Array:
+    """`[T]`: the squared norm of each task's parameters, leaves `[T, ...]`."""
+    leaves = jax.tree.leaves(stacked_params)
+    return sum(jnp.sum(jnp.square(x).reshape(x.shape[0], -1), axis=1) for x in leaves)
 
 
 def env_sac(cfg: TrainConfig, env: TaskEnv, regulariser=None) -> SAC:

@@ -82,8 +82,9 @@ class CAMRLConfig:
     d: float = 200.0  # steepness of the soft rank; 0 makes every rank constant
     mu1: float = 0.01  # sparsity weight of ||b_t||_1 in term0 and Omega_t
     mu2: float = 0.01  # weight of -b . l_t in term0
-    radius: float = 0.05  # l1-ball radius of each row b_t
+    radius: float = 0.05  # l1-ball radius of each row b_t (the paper: < 1/2)
     kappa: float = 0.01  # weight of Omega_t in the curriculum actor loss (SPEC section 6)
+    omega_through_adam: bool = False  # Omega's parameter terms in the loss Adam sees (literal form)
     fw_iters: int = 10  # Frank-Wolfe iterations per position
     weights: str = "kendall"  # lambda_k: 'kendall' (uncertainty) or 'fixed' (the fallback)
     zero_lambdas: tuple[int, ...] = ()  # ablations: these lambda_k are forced to 0
@@ -262,8 +263,11 @@ def _validate_camrl(c: CAMRLConfig) -> None:
             raise ConfigError(f"invalid camrl.{name}={getattr(c, name)!r}; it must be > 0 (or inf)")
     for name in ("c", "d", "mu1", "mu2", "kappa"):
         _positive(f"camrl.{name}", getattr(c, name), allow_zero=True)
-    if not 0.0 < c.radius < 0.5:
-        raise ConfigError(f"invalid camrl.radius={c.radius!r}; it must lie in (0, 0.5)")
+    if not (c.radius > 0.0 and math.isfinite(c.radius)):
+        raise ConfigError(
+            f"invalid camrl.radius={c.radius!r}; it must be a positive number (the paper's "
+            "analysis takes it below 0.5, PRESET=transfer uses 1)"
+        )
     _choice("camrl.weights", c.weights, WEIGHTINGS)
     _choice("camrl.similarity", c.similarity, SIMILARITIES)
     _choice("prior", c.prior, PRIORS)

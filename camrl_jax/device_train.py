@@ -256,6 +256,12 @@ class OnDeviceCAMRLTrainer(OnDeviceLoop, CAMRLTrainer):
 
         self._device_train_task = jax.jit(train_task, donate_argnums=(0, 1, 2))
 
+    def mutual_evaluation(self) -> dict:
+        """`CAMRLTrainer.mutual_evaluation`; the restored env state goes back onto the mesh."""
+        record = super().mutual_evaluation()
+        self.env.env_state = shard_tasks(self.env.env_state, self.mesh)
+        return record
+
     def train_task(self, t: int, omega_inputs) -> dict:
         """`K` env steps of task `t` only and its regularised updates, in one jitted call."""
         cfg = self.cfg

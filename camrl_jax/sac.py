@@ -5,7 +5,8 @@
 - `init(key) -> SACState` of one task; `init_stacked(key, T)` the `[T, ...]`-stacked state;
 - `update(state, batch, key, reg_inputs) -> (state, metrics)`, one gradient step of one task
   (twin-Q critic, then actor, then temperature, then Polyak targets);
-- `act(actor_params, obs, key, mask)` / `act_deterministic(actor_params, obs, mask)`.
+- `act(actor_params, obs, key, mask)` / `act_deterministic(actor_params, obs, mask)`;
+- `first_hidden(actor_params, obs)`: the first hidden layer's pre-activations (diagnostics).
 
 Continuous suites use tanh-Gaussian SAC; discrete ones (MiniGrid, Atari) discrete SAC
 (Christodoulou 2019, SPEC section 1): a categorical actor over the task's valid actions (the
@@ -16,9 +17,11 @@ targets, the policy loss and the temperature loss.
 `jax.vmap(update)` over all `T` tasks in one `lax.scan`, sampling from the replay buffer
 inside the scan, with the state donated.
 
-The actor loss takes an additive regulariser hook `regulariser(actor_params, policy_loss,
-reg_inputs) -> scalar` (CAMRL plugs `kappa * Omega_t` in there); only the actor's
-gradient sees it, and `metrics['actor_loss']` stays the plain policy loss `L(w_t)`.
+The actor update takes an `ActorRegulariser` (CAMRL's `kappa * Omega_t`, SPEC section 6): a
+scale `c` of the policy loss, so that Adam sees the gradient of `(1 + c) L(w)`, and a
+parameter-space penalty applied as a decoupled step `w <- w - lr * grad` after Adam's update
+(or, `decoupled=False`, added to the loss as the literal form). Only the actor sees it;
+`metrics['actor_loss']` stays the plain policy loss `L(w_t)`.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import optax
@@ -36,7 +40,20 @@ from camrl_jax.config import SACConfig
 from camrl_jax.nets import make_networks, masked_log_softmax, sample_tanh_gaussian
 
 Params = Any
-Regulariser = Callable[[Params, jax.Array, Any], jax.Array]
+
+
+class ActorRegulariser(NamedTuple):
+    """Additions to one task's actor update; `inputs` is the update's `reg_inputs`.
+
+    `loss_scale(inputs) -> c []`: the actor's loss is `(1 + c) L(w)` (through Adam).
+    `penalty(actor_params, inputs) -> []`: a parameter-space term, applied as a decoupled
+    gradient step at the actor's learning rate after Adam's update (`decoupled`, as AdamW
+    decouples weight decay), or added to the loss that Adam sees (`decoupled=False`).
+    """
+
+    loss_scale: Callable[[Any], jax.Array]
+    penalty: Callable[[Params, Any], jax.Array]
+    decoupled: bool = True
 
 
 class SACState(struct.PyTreeNode):
@@ -60,13 +77,14 @@ class SAC(NamedTuple):
     act: Callable
     act_deterministic: Callable
     discrete: bool
+    first_hidden: Callable
 
 
 def make_sac(
     cfg: SACConfig,
     obs_dim: int,
     act_dim: int,
-    regulariser: Regulariser | None = None,
+    regulariser: ActorRegulariser | None = None,
     *,
     discrete: bool = False,
     image_shape: tuple[int, int, int] | None = None,
@@ -173,17 +191,35 @@ def make_sac(
         q = jnp.min(nets.critic.apply(critic_params, obs, action), axis=0)
         return jnp.mean(alpha * log_prob - q), log_prob
 
-    def actor_loss(actor_params, critic_params, log_alpha, obs, key, mask, reg_inputs):
-        """The policy loss plus the regulariser hook (curriculum mode)."""
-        policy_loss, log_prob = policy_loss_of(
-            actor_params, critic_params, log_alpha, obs, key, mask
+    def actor_step(state: SACState, critic_params, obs, key, reg_inputs):
+        """Adam on the policy loss (scaled by the regulariser, plus its penalty if that is not
+        decoupled), then the decoupled penalty step: `(actor_params, opt_state, L, E[log pi],
+        extra metrics)`. Extra metrics with a regulariser: `regulariser` (`c L + penalty`) and
+        `omega_grad_ratio` (`||c grad L + grad penalty|| / ||grad L||`)."""
+        params = state.actor_params
+        (p_loss, log_prob), g_policy = jax.value_and_grad(policy_loss_of, has_aux=True)(
+            params, critic_params, state.log_alpha, obs, key, state.action_mask
         )
-        reg = (
-            jnp.zeros(())
-            if regulariser is None
-            else regulariser(actor_params, policy_loss, reg_inputs)
-        )
-        return policy_loss + reg, (policy_loss, reg, log_prob)
+        if regulariser is None:
+            updates, opt_state = optimiser.update(g_policy, state.actor_opt_state)
+            extra = {"regulariser": jnp.zeros(())}
+            return optax.apply_updates(params, updates), opt_state, p_loss, log_prob, extra
+        scale = regulariser.loss_scale(reg_inputs)
+        penalty, g_penalty = jax.value_and_grad(regulariser.penalty)(params, reg_inputs)
+        g_adam = jax.tree.map(lambda g: (1.0 + scale) * g, g_policy)
+        if not regulariser.decoupled:
+            g_adam = jax.tree.map(jnp.add, g_adam, g_penalty)
+        updates, opt_state = optimiser.update(g_adam, state.actor_opt_state)
+        params = optax.apply_updates(params, updates)
+        if regulariser.decoupled:
+            params = jax.tree.map(lambda w, g: w - cfg.lr * g, params, g_penalty)
+        g_omega = jax.tree.map(lambda gl, gp: scale * gl + gp, g_policy, g_penalty)
+        extra = {
+            "regulariser": scale * p_loss + penalty,
+            "omega_grad_ratio": optax.global_norm(g_omega)
+            / jnp.maximum(optax.global_norm(g_policy), jnp.finfo(jnp.float32).tiny),
+        }
+        return params, opt_state, p_loss, log_prob, extra
 
     def alpha_loss(log_alpha, log_prob, action_mask):
         """Temperature loss `-mean(log_alpha (E[log pi] + target_entropy))`."""
@@ -199,17 +235,9 @@ def make_sac(
         c_updates, critic_opt_state = optimiser.update(c_grads, state.critic_opt_state)
         critic_params = optax.apply_updates(state.critic_params, c_updates)
 
-        (_, (p_loss, reg, log_prob)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor_params,
-            critic_params,
-            state.log_alpha,
-            batch.obs,
-            k_actor,
-            state.action_mask,
-            reg_inputs,
+        actor_params, actor_opt_state, p_loss, log_prob, extra = actor_step(
+            state, critic_params, batch.obs, k_actor, reg_inputs
         )
-        a_updates, actor_opt_state = optimiser.update(a_grads, state.actor_opt_state)
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
 
         t_loss, t_grad = jax.value_and_grad(alpha_loss)(
             state.log_alpha, log_prob, state.action_mask
@@ -235,7 +263,7 @@ def make_sac(
             "alpha": jnp.exp(log_alpha),
             "entropy": -jnp.mean(log_prob),
             "q_mean": q_mean,
-            "regulariser": reg,
+            **extra,
         }
         return new_state, metrics
 
@@ -254,7 +282,14 @@ def make_sac(
             return jnp.argmax(logits, axis=-1).astype(jnp.int32)
         return jnp.tanh(nets.actor.apply(actor_params, obs)[0])
 
-    return SAC(init, init_stacked, update, act, act_deterministic, discrete)
+    def first_hidden(actor_params, obs):
+        """Pre-activations of the actor's first fully connected hidden layer `[..., H]`."""
+        _, captured = nets.actor.apply(
+            actor_params, obs, capture_intermediates=lambda module, _: isinstance(module, nn.Dense)
+        )
+        return captured["intermediates"]["MLP_0"]["Dense_0"]["__call__"][0]
+
+    return SAC(init, init_stacked, update, act, act_deterministic, discrete, first_hidden)
 
 
 def stack_task_states(init_one, key, num_tasks: int, independent: bool, action_mask=None):

@@ -61,6 +61,7 @@ from camrl_jax.sharding import (
 METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_loss", "alpha")
 # Config fields a resumed run may change (the rest must equal the checkpoint's).
 RESUMABLE_FIELDS = ("epochs", "out", "progress", "ckpt_every", "devices")
+DIAGNOSTIC_STATES = 256  # replay states per task that `actor_dead_units` looks at
 CKPT_SECONDS = 600.0  # `ckpt_every=0`: checkpoint after the first epoch this long after the last
 # Record fields that differ between identical runs.
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
@@ -188,6 +189,7 @@ class Trainer:
         self._acting_device = acting_device()
         self._act = jax.jit(self._act_impl)
         self._act_deterministic = jax.jit(self.agent.act_deterministic)
+        self._diagnostics = jax.jit(self._diagnostics_impl)
         self._set_acting(self.state)
         self._pending = []  # metrics of dispatched updates not yet fetched and checked
         self._local_error = None  # a non-finite value this process saw (several processes)
@@ -253,6 +255,21 @@ class Trainer:
     def _act_impl(self, state, obs, step):
         keys = jax.random.split(jax.random.fold_in(self.act_key, step), obs.shape[0])
         return self.agent.act(state, obs, keys)
+
+    def _diagnostics_impl(self, state, replay, key):
+        keys = jax.random.split(key, self.num_tasks)
+        states = rb.sample(replay, keys, DIAGNOSTIC_STATES).obs  # [T, M, o]
+        return self.agent.diagnostics(state, states)
+
+    def diagnostics(self, epoch: int) -> dict:
+        """The agent's per-task network diagnostics (`Agent.diagnostics`, `{name: [T]}`) on
+        `DIAGNOSTIC_STATES` replay states per task; {} for an agent without them. Its key is its
+        own: no other random stream moves."""
+        if self.agent.diagnostics is None or getattr(self, "replay", None) is None:
+            return {}
+        key = jax.random.fold_in(jax.random.fold_in(self.update_key, 2**31 - 2), epoch)
+        values = distributed.fetch(self._diagnostics(self.state, self.replay, key))
+        return {name: np.asarray(v) for name, v in values.items()}
 
     # --- acting -------------------------------------------------------------------------------
     def _set_acting(self, state) -> None:
@@ -481,6 +498,7 @@ class Trainer:
                 self.prefill()
             for epoch in range(self.epoch, cfg.epochs):
                 record = {"epoch": epoch, **self.train_epoch(epoch), **self.env.epoch_metrics()}
+                record.update(self.diagnostics(epoch))
                 last = epoch == cfg.epochs - 1
                 if last or (epoch + 1) % max(cfg.eval_every, 1) == 0:
                     episodes = cfg.final_eval_episodes if last else cfg.eval_episodes

@@ -1,8 +1,10 @@
 """The paper's CAMRL figures, drawn from a CAMRL run's records (or, for Figure 2, computed):
 `transfer_rank` (B - I beside the mutual-evaluation rank matrix PR, Figure 4), `i_mul_curves`
 (I_mul and its three terms), `frank_wolfe_convergence` (objective and gap per Frank-Wolfe
-iteration, the appendix figure) and `soft_rank_curves` (the tanh rank function for several d,
-Figure 2). Every figure function writes one PNG and returns the arrays it plotted.
+iteration, the appendix figure), `soft_rank_curves` (the tanh rank function for several d,
+Figure 2) and `diagnostic_curves` (what Omega does to the actors: their squared norms, dead
+units and Omega's gradient ratio per task, for CAMRL and SAC runs alike). Every figure
+function writes one PNG and returns the arrays it plotted.
 """
 
 from __future__ import annotations
@@ -252,3 +254,51 @@ def soft_rank_curves(
         fig.suptitle(f"Soft rank y = 1 + Σ σ_d(x_s - x) of one entry among {len(others) + 1}")
         save(fig, out)
     return {"x": x, "ds": np.asarray(ds), "soft": soft, "hard": hard, "others": np.asarray(others)}
+
+
+# --- network diagnostics over epochs (issue: CAMRL that does no harm) ------------------------
+DIAGNOSTIC_LABELS = {
+    "actor_sq_norm": "actor ||w||^2",
+    "actor_dead_units": "dead first-layer units (fraction)",
+    "omega_grad_ratio": "||grad kappa Omega|| / ||grad L|| (curriculum)",
+}
+
+
+def diagnostic_curves(runs, out: Path) -> dict | None:
+    """`diagnostics.png`: one panel per recorded diagnostic (`DIAGNOSTIC_LABELS`), one line per
+    task, the mean over the seeds `runs` at each epoch that records it (the gradient ratio only
+    in curriculum epochs, log scale). Returns `{key: (epochs [E], mean [E, T])}`, or None (and
+    draws nothing) if no run records any diagnostic."""
+    runs = [load_run(r) for r in runs]
+    names, curves = runs[0].task_names, {}
+    for key in DIAGNOSTIC_LABELS:
+        by_epoch = [{r["epoch"]: as_array(r[key]) for r in run.records if key in r} for run in runs]
+        epochs = sorted(set().union(*by_epoch))
+        if epochs:
+            values = np.full((len(runs), len(epochs), len(names)), np.nan)
+            for s, recs in enumerate(by_epoch):
+                for e, epoch in enumerate(epochs):
+                    if epoch in recs:
+                        values[s, e] = recs[epoch]
+            curves[key] = (np.asarray(epochs), np.nanmean(values, axis=0))
+    if not curves:
+        return None
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(
+            1, len(curves), figsize=(5 * len(curves), 4), squeeze=False, layout="constrained"
+        )
+        for ax, (key, (epochs, mean)) in zip(axes.flat, curves.items()):
+            marker = "." if len(epochs) < 40 else None
+            for t, name in enumerate(names):
+                ax.plot(epochs, mean[:, t], color=f"C{t % 10}", marker=marker, label=name)
+            if key == "omega_grad_ratio":
+                ax.set_yscale("log")
+            ax.set_title(DIAGNOSTIC_LABELS[key])
+            ax.set_xlabel("epoch")
+            ax.grid(alpha=0.3)
+            integer_x(ax)
+        ncol = min(len(names), 5)
+        fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="outside lower center", ncol=ncol)
+        fig.suptitle(f"{runs[0].algo}: network diagnostics per task, mean over {len(runs)} seed(s)")
+        save(fig, out)
+    return curves

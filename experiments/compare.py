@@ -123,6 +123,11 @@ def run_options(args, algo: str, preset_name: str, distral, seed: int) -> list[s
         value = getattr(args, flag)
         if value not in (None, ""):
             options += [f"--{flag.replace('_', '-')}", str(value)]
+    for flag in ("kappa", "radius"):
+        if getattr(args, flag, None) is not None:
+            options += [f"--{flag}", repr(getattr(args, flag))]
+    if getattr(args, "omega_through_adam", False):
+        options.append("--omega-through-adam")
     return options
 
 
@@ -185,6 +190,13 @@ def parse_compare_args(argv=None):
     )
     p.add_argument("--preset", default="default", help="the CAMRL preset of --algos camrl")
     p.add_argument("--prior", default="")
+    p.add_argument("--kappa", type=float, help="CAMRL's weight of Omega_t (every CAMRL run)")
+    p.add_argument("--radius", type=float, help="CAMRL's l1-ball radius (every CAMRL run)")
+    p.add_argument(
+        "--omega-through-adam",
+        action="store_true",
+        help="CAMRL: Omega's parameter terms through Adam (the literal form; every CAMRL run)",
+    )
     p.add_argument(
         "--baseline",
         default="",

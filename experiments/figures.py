@@ -11,6 +11,8 @@ run's own figures. Per run or seed group (`make_figures`):
 - `curves.png`: the mean over tasks of the evaluation success rate (suites with a success flag),
   the evaluation return and the training return, with a 95% bootstrap band over seeds;
 - `rewards.png`, `success.png`: per-task small multiples, mean and standard error over seeds;
+- `diagnostics.png`: each task's actor `||w||^2`, dead first-layer units and (CAMRL's
+  curriculum epochs) Omega's gradient ratio over epochs, mean over seeds;
 - for CAMRL, from the first run: `transfer_rank.png`, `i_mul.png`, `frank_wolfe.png`
   (experiments/camrl_figures.py).
 `comparison_figures` (`make compare`) draws every column's task-mean curves in one figure, the
@@ -32,6 +34,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from camrl_figures import (  # noqa: F401  (part of this module's interface)
     TERM_LABELS,
+    diagnostic_curves,
     frank_wolfe_convergence,
     i_mul_curves,
     performance_rank,
@@ -237,6 +240,8 @@ def make_figures(run_dirs: list[Path], out_dir: Path, x: str = "epoch") -> dict[
     if has_success(runs[0]):
         paths["success"] = out_dir / "success.png"
         task_curves(runs, paths["success"], ("eval_success", "train_success"), "success rate", x)
+    if diagnostic_curves(runs, out_dir / "diagnostics.png") is not None:
+        paths["diagnostics"] = out_dir / "diagnostics.png"
     first = runs[0]
     if not first.is_camrl:
         print(

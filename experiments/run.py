@@ -35,6 +35,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     p.add_argument("--preset", default="default", help="CAMRL ablation preset (see README)")
     p.add_argument("--prior", default="", help="prior difficulty ranking for term5: mt10")
+    p.add_argument("--kappa", type=float, help="CAMRL: weight of Omega_t (default: the preset's)")
+    p.add_argument(
+        "--radius",
+        type=float,
+        help="CAMRL: l1-ball radius of each row of B (default: the preset's)",
+    )
+    p.add_argument(
+        "--omega-through-adam",
+        action="store_true",
+        help="CAMRL: Omega's parameter terms in the loss Adam sees (the literal form), instead of "
+        "a decoupled step after Adam",
+    )
     p.add_argument("--epochs", type=int, help="epochs of steps_per_epoch env steps per task")
     p.add_argument("--seed", type=int, help="random seed (the first one, with --seeds)")
     p.add_argument(
@@ -134,7 +146,14 @@ def config_from_args(args: argparse.Namespace):
 
         changes["epochs"] = PAPER_PROTOCOL["epochs"]
     sac = SACConfig() if args.batch_size is None else SACConfig(batch_size=args.batch_size)
-    camrl = preset(args.preset, **({"prior": args.prior} if args.prior else {}))
+    camrl_changes = {
+        k: getattr(args, k) for k in ("kappa", "radius") if getattr(args, k) is not None
+    }
+    if args.prior:
+        camrl_changes["prior"] = args.prior
+    if args.omega_through_adam:
+        camrl_changes["omega_through_adam"] = True
+    camrl = preset(args.preset, **camrl_changes)
     distral = {
         k: v
         for k, v in (("inv_beta", args.distral_inv_beta), ("lr", args.distral_lr))

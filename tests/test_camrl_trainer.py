@@ -116,3 +116,36 @@ def test_position_step_compiles_once_over_a_real_run():
         for epoch in range(3):
             trainer.train_epoch(epoch)
         assert trainer._position.trace_counter.n == 1 and trainer._position._cache_size() == 1
+
+
+def test_mutual_evaluation_leaves_the_training_episodes_bit_identical():
+    """SPEC section 7: the evaluated tasks' env state, observations and running episode
+    statistics are restored after the pairs' episodes."""
+    env = FakeTaskEnv(horizon=50)
+    trainer = CAMRLTrainer(camrl_config(), env=env)
+    trainer.prefill()
+    trainer.parallel_epoch()  # mid-episode: 4 steps into 50-step episodes
+    before = (env.get_state(), trainer.obs.copy(), list(trainer.stats.running))
+    record = trainer.mutual_evaluation()
+    assert record["mutual_eval_steps"] == 3 * 2 * 50  # every episode ran to its time limit
+    state, obs, running = env.get_state(), trainer.obs, list(trainer.stats.running)
+    assert state["obs"] == before[0]["obs"] and state["t"] == before[0]["t"]
+    np.testing.assert_array_equal(obs, before[1])
+    assert running == before[2]
+
+
+def test_single_task_camrl_is_sac_record_for_record(tmp_path):
+    """SPEC section 6, T = 1: every epoch is parallel, so CAMRL trains exactly like SAC."""
+    records = {}
+    for algo in ("camrl", "sac"):
+        cfg = camrl_config(always_curriculum=True).replace(
+            algo=algo, epochs=3, out=str(tmp_path / algo)
+        )
+        run_dir = train(cfg, env=FakeTaskEnv(num_tasks=1))
+        lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+        records[algo] = [json.loads(x) for x in lines]
+    shared = ("train_return", "critic_loss", "actor_loss", "eval_return", "actor_sq_norm")
+    for camrl, sac in zip(records["camrl"], records["sac"], strict=True):
+        assert camrl["mode"] == "parallel"
+        for key in shared:
+            assert camrl[key] == sac[key], key

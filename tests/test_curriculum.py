@@ -16,7 +16,9 @@ from camrl_jax.camrl.curriculum import (
     make_task_step,
     position_lambdas,
 )
+from camrl_jax.camrl.objective import OmegaInputs
 from camrl_jax.camrl.stats import init_stats, update_stats
+from camrl_jax.camrl.transfer import flatten_tasks
 from camrl_jax.config import CAMRLConfig, SACConfig
 from camrl_jax.sac import make_sac
 
@@ -98,9 +100,10 @@ def test_lambdas_fallback_kendall_and_ablation_zeros():
     )
     for x in ([1.0, 2, 3, 4, 5, 6], [3.0, 2, 5, 4, 9, 6]):
         stats = update_stats(stats, jnp.asarray(x))
-    # each term's two records differ by d: population std d / 2
+    # each term's two records differ by d: population std d / 2; no spread keeps the fallback
     sigma = np.array([2.0, 0, 2, 0, 4, 0]) / 2
     expected = np.r_[1 / (2 * sigma[0] ** 2 + 0.01), 1 / (4 * sigma[1:] ** 2 + 0.01)]
+    expected[[1, 3, 5]] = 0.01
     np.testing.assert_allclose(position_lambdas(stats, CAMRLConfig(), True), expected, rtol=1e-5)
     ablated = position_lambdas(stats, CAMRLConfig(zero_lambdas=(2, 3, 4)), True)
     np.testing.assert_allclose(ablated[2:5], 0.0)
@@ -132,3 +135,42 @@ def test_task_step_updates_only_the_chosen_task():
     assert not np.allclose(kernel(after)[t], kernel(before)[t])
     assert float(metrics["regulariser"]) != 0.0 and np.isfinite(metrics["actor_loss"])
     assert int(after.steps[t]) == 2 and int(after.steps[(t + 1) % T]) == 0
+
+
+def first_position_inputs(agents, task: int, lambdas) -> OmegaInputs:
+    """The first position with `B = I`: `P` empty, so `Omega_t`'s parameter part is
+    `lambda1 (||w_t||^2 + sum_{s != t} ||w_s||^2)` and `dOmega/dw_t = 2 lambda1 w_t`."""
+    return OmegaInputs(
+        jnp.int32(task),
+        flatten_tasks(agents.actor_params),
+        jnp.eye(T),
+        jnp.zeros(T, bool),
+        jnp.ones(T, bool),
+        jnp.asarray(lambdas, jnp.float32),
+    )
+
+
+@pytest.mark.parametrize("through_adam", [False, True])
+def test_omega_on_a_coordinate_without_policy_gradient(through_adam):
+    """SPEC section 6, decided: a first-layer weight of a constant-zero observation dimension
+    gets no policy gradient; the decoupled step moves it by exactly `lr * kappa * lambda1 *
+    2 w` per update (hand-computed), `omega_through_adam` by about `lr` (Adam's first step)."""
+    cfg = CAMRLConfig(kappa=0.01, omega_through_adam=through_adam)
+    _, agents, _ = setup()
+    lam1, lr = 0.5, TINY_SAC.lr
+    inputs = first_position_inputs(agents, 1, [1.0, lam1, 0.01, 0.01, 0.01, 0.0])
+    sac_reg = make_sac(TINY_SAC, OBS, ACT, regulariser=make_regulariser(cfg))
+    obs = jax.random.normal(jax.random.key(3), (T, 16, OBS)).at[..., 0].set(0.0)
+    data = rb.Transition(obs, jnp.zeros((T, 16, ACT)), jnp.ones((T, 16)), obs, jnp.zeros((T, 16)))
+    replay = rb.insert(rb.init_replay(T, 16, OBS, ACT), data)
+    row0 = lambda s: np.asarray(s.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"][1, 0])
+    before = row0(agents)
+    after, _ = make_task_step(sac_reg, batch_size=8, num_updates=2)(
+        agents, replay, inputs.task, jax.random.key(1), inputs
+    )
+    if through_adam:
+        moved = np.abs(row0(after) - before)
+        assert moved.max() > lr  # two steps of about lr each, whatever the penalty's size
+    else:
+        expected = before * (1.0 - lr * cfg.kappa * lam1 * 2.0) ** 2
+        np.testing.assert_allclose(row0(after), expected, rtol=1e-6)

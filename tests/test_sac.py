@@ -12,7 +12,7 @@ from conftest import TINY_SAC, task
 from camrl_jax import replay as rb
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import sample_tanh_gaussian
-from camrl_jax.sac import make_multitask_step, make_sac
+from camrl_jax.sac import ActorRegulariser, make_multitask_step, make_sac
 
 pytestmark = pytest.mark.pure
 T, OBS, ACT, B = 3, 5, 2, 8
@@ -148,26 +148,78 @@ def test_common_and_independent_initialisation():
     chex.assert_trees_all_equal(common.critic_params, common.target_critic_params)
 
 
-def test_regulariser_hook_is_added_to_the_actor_loss_only():
-    batch = random_batch(jax.random.key(1), lead=())
-    key = jax.random.key(2)
+def l2_regulariser(decoupled: bool, loss_scale: float = 0.0) -> ActorRegulariser:
+    """`c = loss_scale`, penalty `s ||w||^2` with `s = reg_inputs`."""
+    return ActorRegulariser(
+        loss_scale=lambda s: jnp.float32(loss_scale),
+        penalty=lambda params, s: s * sum(jnp.sum(x**2) for x in jax.tree.leaves(params)),
+        decoupled=decoupled,
+    )
+
+
+def dead_input_batch(key) -> rb.Transition:
+    """Observation dimension 0 is always 0: the first layer's kernel row 0 gets no policy
+    gradient (like Meta-World's constant observation dimensions)."""
+    batch = random_batch(key, lead=())
+    return batch._replace(
+        obs=batch.obs.at[:, 0].set(0.0), next_obs=batch.next_obs.at[:, 0].set(0.0)
+    )
+
+
+def kernel_row0(state):
+    return np.asarray(state.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"][0])
+
+
+def test_decoupled_penalty_moves_a_zero_gradient_coordinate_by_exactly_lr_times_its_gradient():
+    """SPEC section 6: Adam never sees the penalty, so a coordinate without policy gradient
+    moves by exactly `lr * d(penalty)/dw = lr * 2 s w` per step (hand-computed), and Adam's
+    moments of it stay zero."""
+    sac = make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(decoupled=True))
+    state, s, lr = sac.init(jax.random.key(0)), 0.5, TINY_SAC.lr
+    expected = kernel_row0(state)
+    for step in range(3):
+        state, _ = sac.update(
+            state, dead_input_batch(jax.random.key(step)), jax.random.key(9), s
+        )
+        expected = expected - lr * (2 * s * expected)
+        np.testing.assert_allclose(kernel_row0(state), expected, rtol=1e-6)
+    mu = state.actor_opt_state[0].mu["params"]["MLP_0"]["Dense_0"]["kernel"][0]
+    np.testing.assert_array_equal(mu, 0.0)
+
+
+def test_penalty_through_adam_moves_a_zero_gradient_coordinate_at_the_full_learning_rate():
+    """The literal form (`omega_through_adam`): Adam's first step is `lr * g / (|g| + eps)`, so
+    even a tiny penalty moves the coordinate by about `lr` (the damage SPEC section 6 names)."""
+    sac = make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(decoupled=False))
+    state, s, lr = sac.init(jax.random.key(0)), 1e-7, TINY_SAC.lr
+    before = kernel_row0(state)
+    state, _ = sac.update(state, dead_input_batch(jax.random.key(0)), jax.random.key(9), s)
+    g = 2 * s * before
+    np.testing.assert_allclose(kernel_row0(state), before - lr * g / (np.abs(g) + 1e-8), rtol=1e-5)
+    assert np.abs(kernel_row0(state) - before).max() > 0.5 * lr
+
+
+def test_regulariser_metrics_and_only_the_actor_moves():
+    batch, key = random_batch(jax.random.key(1), lead=()), jax.random.key(2)
     plain = make_sac(TINY_SAC, OBS, ACT)
     state = plain.init(jax.random.key(0))
-    l2 = lambda params, policy_loss, scale: (
-        scale * sum(jnp.sum(x**2) for x in jax.tree.leaves(params))
-    )
-    hooked = make_sac(TINY_SAC, OBS, ACT, regulariser=l2)
     s0, m0 = plain.update(state, batch, key)
-    s1, _ = hooked.update(state, batch, key, jnp.float32(0.0))
-    s2, m2 = hooked.update(state, batch, key, jnp.float32(10.0))
-    chex.assert_trees_all_close(s0, s1)
-    expected = 10.0 * sum(jnp.sum(x**2) for x in jax.tree.leaves(state.actor_params))
-    np.testing.assert_allclose(m2["regulariser"], expected, rtol=1e-5)
-    np.testing.assert_allclose(m2["actor_loss"], m0["actor_loss"], rtol=1e-6)  # plain L(w)
-    chex.assert_trees_all_close(s2.critic_params, s0.critic_params)  # critic untouched
-    k0 = s0.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
-    k2 = s2.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
-    assert not np.allclose(k0, k2)
+    for decoupled in (True, False):
+        hooked = make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(decoupled))
+        s1, _ = hooked.update(state, batch, key, jnp.float32(0.0))
+        chex.assert_trees_all_close(s0, s1)  # a zero regulariser is plain SAC
+        s2, m2 = hooked.update(state, batch, key, jnp.float32(10.0))
+        expected = 10.0 * sum(jnp.sum(x**2) for x in jax.tree.leaves(state.actor_params))
+        np.testing.assert_allclose(m2["regulariser"], expected, rtol=1e-5)
+        np.testing.assert_allclose(m2["actor_loss"], m0["actor_loss"], rtol=1e-6)  # plain L(w)
+        chex.assert_trees_all_close(s2.critic_params, s0.critic_params)  # critic untouched
+        assert not np.allclose(kernel_row0(s2), kernel_row0(s0))
+    # a loss scale c alone: Omega's gradient is c grad L, the ratio is c; the penalty adds c L
+    scaled = make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(True, loss_scale=0.25))
+    _, m3 = scaled.update(state, batch, key, jnp.float32(0.0))
+    np.testing.assert_allclose(m3["omega_grad_ratio"], 0.25, rtol=1e-5)
+    np.testing.assert_allclose(m3["regulariser"], 0.25 * m0["actor_loss"], rtol=1e-5)
+    assert "omega_grad_ratio" not in m0
 
 
 def test_tanh_gaussian_log_prob_matches_change_of_variables():

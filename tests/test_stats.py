@@ -103,9 +103,14 @@ def test_kendall_weights_fallback_with_fewer_than_two_records(maybe_jit):
     np.testing.assert_allclose(weights(empty), [1.0] + [0.01] * 5)
     once = st.update_stats(empty, jnp.arange(6.0))
     np.testing.assert_allclose(weights(once), [1.0] + [0.01] * 5)
-    # two equal records: sigma = 0 -> 1 / eps = 100 for every term
+    # two equal records: sigma = 0 keeps the fallback (SPEC section 4), not 1 / eps = 100
     twice = st.update_stats(once, jnp.arange(6.0))
-    np.testing.assert_allclose(weights(twice), [100.0] * 6, rtol=1e-5)
+    np.testing.assert_allclose(weights(twice), [1.0] + [0.01] * 5)
+    # only the term without spread falls back
+    spread = st.update_stats(twice, jnp.arange(6.0).at[2].set(4.0))
+    sigma2 = np.std([2.0, 2.0, 4.0])
+    expected = [1.0, 0.01, 1 / (4 * sigma2**2 + 0.01), 0.01, 0.01, 0.01]
+    np.testing.assert_allclose(weights(spread), expected, rtol=1e-5)
 
 
 def test_mismatched_shapes_are_rejected():

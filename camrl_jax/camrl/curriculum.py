@@ -27,7 +27,8 @@ from camrl_jax.camrl.objective import (
     OmegaInputs,
     objective,
     objective_terms,
-    omega,
+    omega_loss_scale,
+    omega_penalty,
     position_inputs,
     select_task,
 )
@@ -40,7 +41,7 @@ from camrl_jax.camrl.transfer import (
     similarity,
 )
 from camrl_jax.config import CAMRLConfig
-from camrl_jax.sac import SAC
+from camrl_jax.sac import SAC, ActorRegulariser
 
 FIXED_LAMBDAS = (1.0, 0.01, 0.01, 0.01, 0.01, 0.01)  # the Kendall fallback, SPEC section 4
 
@@ -173,14 +174,16 @@ def _jit_counting_traces(fn, what: str):
     return jitted
 
 
-def make_regulariser(cfg: CAMRLConfig):
-    """The SAC actor-loss hook `kappa * Omega_t(w_t)` (SPEC section 6), `w_t` = the flattened
-    actor of the task in training."""
-
-    def regulariser(actor_params, policy_loss, inputs: OmegaInputs):
-        return cfg.kappa * omega(ravel_pytree(actor_params)[0], policy_loss, inputs, cfg.mu1)
-
-    return regulariser
+def make_regulariser(cfg: CAMRLConfig) -> ActorRegulariser:
+    """`kappa * Omega_t` as the SAC actor update's regulariser (SPEC section 6), `w_t` = the
+    flattened actor of the task in training: the policy-loss part scales the loss that Adam
+    sees; the parameter-space part is a decoupled step after Adam's update, or (option
+    `omega_through_adam`, the literal form) part of that loss."""
+    return ActorRegulariser(
+        loss_scale=lambda inputs: cfg.kappa * omega_loss_scale(inputs, cfg.mu1),
+        penalty=lambda params, inputs: cfg.kappa * omega_penalty(ravel_pytree(params)[0], inputs),
+        decoupled=not cfg.omega_through_adam,
+    )
 
 
 def make_task_step(sac: SAC, batch_size: int, num_updates: int):

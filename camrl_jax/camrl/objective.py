@@ -144,13 +144,24 @@ class OmegaInputs(NamedTuple):
 
 
 def omega(w_t: jax.Array, policy_loss: jax.Array, inp: OmegaInputs, mu1: float) -> jax.Array:
-    """`Omega_t(w_t)`, SPEC section 6 (Eq. 3 plus Eq. 15's basis term); `w_t [P]`.
+    """`Omega_t(w_t)`, SPEC section 6 (Eq. 3 plus Eq. 15's basis term); `w_t [P]`:
+    `omega_loss_scale * L(w_t) + omega_penalty(w_t)`."""
+    return omega_loss_scale(inp, mu1) * policy_loss + omega_penalty(w_t, inp)
 
-    `lambda0 (1 + mu1 ||b_t||_1) L(w_t) + lambda1 ||w_t - sum_{j in P} B_jt w_j||^2
-    + lambda1 sum_{s in U - t} ||w_s - sum_{j in P} B_js w_j - B_ts w_t||^2`. Every other
-    task's weights are stop-gradient, so only `w_t` (and, through `policy_loss`, the actor)
-    receives gradient. With `P` empty the Eq. 3 term is plain weight decay `||w_t||^2`.
-    """
+
+def omega_loss_scale(inp: OmegaInputs, mu1: float) -> jax.Array:
+    """`lambda0 (1 + mu1 ||b_t||_1)` `[]`: the weight of `L(w_t)` in `Omega_t` (the part that goes
+    through Adam with the policy loss, SPEC section 6)."""
+    others = jnp.arange(inp.transfer.shape[0]) != inp.task
+    row = jnp.where(others, inp.transfer[inp.task], 0.0)
+    return inp.lambdas[0] * (1.0 + mu1 * jnp.sum(row))
+
+
+def omega_penalty(w_t: jax.Array, inp: OmegaInputs) -> jax.Array:
+    """`Omega_t`'s parameter-space part `[]` (SPEC section 6; applied as a decoupled step):
+    `lambda1 ||w_t - sum_{j in P} B_jt w_j||^2 + lambda1 sum_{s in U - t} ||w_s - sum_{j in P}
+    B_js w_j - B_ts w_t||^2`. Every other task's weights are stop-gradient, so only `w_t`
+    receives gradient. With `P` empty the Eq. 3 term is plain weight decay `||w_t||^2`."""
     t, others = inp.task, jnp.arange(inp.transfer.shape[0]) != inp.task
     weights = jax.lax.stop_gradient(inp.weights)
     row = jnp.where(others, inp.transfer[t], 0.0)
@@ -158,5 +169,4 @@ def omega(w_t: jax.Array, policy_loss: jax.Array, inp: OmegaInputs, mu1: float) 
     pull = jnp.sum((w_t - base[t]) ** 2)
     resid = weights - base - row[:, None] * w_t[None, :]
     basis = jnp.sum(jnp.where((inp.untrained & others)[:, None], resid, 0.0) ** 2)
-    lam0, lam1 = inp.lambdas[0], inp.lambdas[1]
-    return lam0 * (1.0 + mu1 * jnp.sum(row)) * policy_loss + lam1 * (pull + basis)
+    return inp.lambdas[1] * (pull + basis)

@@ -90,7 +90,9 @@ def kendall_weights(term_stats: RunningStats, eps: float = 0.01) -> jax.Array:
     Paper section 3.4 / SPEC section 4: `lambda0 = 1 / (2 sigma0^2 + eps)` and
     `lambda_k = 1 / (4 sigma_k^2 + eps)` for `k >= 1`, with `sigma_k` the population std
     (ddof=0) of term `k`'s recorded values, `term_stats` of shape `[K]`. Per term, with fewer
-    than two records the fallback applies: `lambda0 = 1`, `lambda_k = 0.01`.
+    than two records, or records without spread (`sigma_k = 0`: e.g. `term1` whenever no other
+    task is untrained, always for `T = 1`), the fallback applies: `lambda0 = 1`, `lambda_k = 0.01`
+    (`1 / eps` would make Omega's parameter terms a weight decay of strength `kappa / eps`).
     """
     chex.assert_rank(term_stats.mean, 1)
     num_terms = term_stats.mean.shape[0]
@@ -99,4 +101,5 @@ def kendall_weights(term_stats: RunningStats, eps: float = 0.01) -> jax.Array:
     fallback = jnp.where(first, 1.0, 0.01)
     sigma = stats_std(term_stats)
     lambdas = 1.0 / (scale * jnp.square(sigma) + eps)
-    return jnp.where(term_stats.count >= 2, lambdas, fallback).astype(jnp.float32)
+    measured = (term_stats.count >= 2) & (sigma > 0.0)
+    return jnp.where(measured, lambdas, fallback).astype(jnp.float32)

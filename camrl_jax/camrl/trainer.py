@@ -23,7 +23,7 @@ from camrl_jax.camrl.curriculum import (
     make_regulariser,
     make_task_step,
 )
-from camrl_jax.camrl.indicator import indicator_terms, update_indicator
+from camrl_jax.camrl.indicator import choose_mode, indicator_terms, update_indicator
 from camrl_jax.camrl.prior import load_prior
 from camrl_jax.checkpoint import rng_state, set_rng_state
 from camrl_jax.config import TrainConfig
@@ -88,8 +88,11 @@ class CAMRLTrainer(Trainer):
             self.camrl.indicator, epoch, self.policy_loss, self.last_return, a=c.a, b=c.b, c=c.c
         )
         record = {"i_mul": float(i_mul), "i_mul_terms": [float(x) for x in terms]}
-        curriculum = epoch >= c.warmup_epochs and (
-            c.always_curriculum or self.mode_rng.uniform() < record["i_mul"]
+        # T = 1: nothing to transfer and no order to learn, every epoch is parallel (SPEC 6)
+        curriculum = (
+            self.env.num_tasks > 1
+            and epoch >= c.warmup_epochs
+            and (c.always_curriculum or bool(choose_mode(i_mul, self.mode_rng.uniform())))
         )
         record.update(self.curriculum_epoch() if curriculum else self.parallel_epoch())
         self.policy_loss = np.asarray(record["actor_loss"], np.float32)
@@ -178,11 +181,14 @@ class CAMRLTrainer(Trainer):
     # --- mutual evaluation --------------------------------------------------------------------
     def mutual_evaluation(self) -> dict:
         """`mutual_pairs` random pairs `i != j`: task i's deterministic policy on task j and
-        j's on i, `p_ij` / `p_ji` = mean return (SPEC section 7). Steps are not budgeted."""
+        j's on i, `p_ij` / `p_ji` = mean return (SPEC section 7). Steps are not budgeted. The
+        training episodes are not disturbed: the environments' state is saved before and
+        restored after (a suite that cannot save it, Atari, restarts the two tasks' episodes)."""
         c, num_tasks = self.cfg.camrl, self.env.num_tasks
         if num_tasks < 2 or c.mutual_pairs == 0:
             return {}
         performance, pairs, steps = np.asarray(self.camrl.performance).copy(), [], 0
+        training = self.env.get_state()
         with self.env.evaluation():
             for _ in range(c.mutual_pairs):
                 i, j = (int(x) for x in self.mutual_rng.choice(num_tasks, 2, replace=False))
@@ -190,17 +196,20 @@ class CAMRLTrainer(Trainer):
                     performance[policy, task], n = self.policy_on_task(policy, task)
                     steps += n
                 pairs.append([i, j])
-        for task in sorted({t for pair in pairs for t in pair}):  # restart training episodes
-            self.obs[task] = self.env.reset_task(task)
-            self.stats.discard_task(task)
+        if training is not None:
+            self.env.set_state(training)
+        else:
+            for task in sorted({t for pair in pairs for t in pair}):
+                self.obs[task] = self.env.reset_task(task)
+                self.stats.discard_task(task)
         performance = jax.device_put(jnp.asarray(performance), self._replicated)
         self.camrl = self.camrl.replace(performance=performance)
         return {"mutual_pairs": pairs, "mutual_eval_steps": steps, "performance": performance}
 
     def policy_on_task(self, policy: int, task: int) -> tuple[float, int]:
         """Mean return of task `policy`'s deterministic policy on task `task`, episodes capped
-        at `mutual_horizon` steps, acting among `task`'s valid actions. Leaves `task` mid-episode:
-        the caller restarts its training episode."""
+        at `mutual_horizon` steps, acting among `task`'s valid actions. Leaves `task` mid-episode
+        (the caller restores its training episode)."""
         c, returns, steps = self.cfg.camrl, [], 0
         for _ in range(c.mutual_episodes):
             obs, total = self.env.reset_task(task), 0.0
