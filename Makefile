@@ -44,7 +44,7 @@ EXPERIMENT_ARGS = $(COMMON_ARGS) --algo $(ALGO) $(if $(SEED),--seed $(SEED)) \
 	$(if $(filter 1,$(RESUME)),--resume) $(if $(DEVICES),--devices $(DEVICES)) \
 	$(if $(filter 0,$(OVERLAP)),--no-overlap)
 
-.PHONY: setup test experiment compare figures bench lint format clean
+.PHONY: setup test experiment compare study figures bench lint format clean
 
 setup: $(STAMP)
 
@@ -70,6 +70,15 @@ compare: setup
 	$(PY) experiments/compare.py $(COMMON_ARGS) --algos $(ALGOS) --seeds $(SEEDS) \
 		$(if $(PRESETS),--presets $(PRESETS)) $(if $(filter 1,$(DISTRAL_GRID)),--distral-grid) \
 		$(if $(BASELINE),--baseline $(BASELINE))
+
+# make study: its own defaults (TASKS=mt3 EPOCHS=30 SEEDS=5) unless given on the command line
+given = $(filter command line environment,$(origin $(1)))
+study: setup
+	$(PY) experiments/study.py $(if $(call given,TASKS),--tasks $(TASKS)) \
+		$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(call given,SEEDS),--seeds $(SEEDS)) \
+		$(if $(OUT),--out $(OUT)) $(if $(ENVS),--envs $(ENVS)) \
+		$(if $(EVAL_EPISODES),--eval-episodes $(EVAL_EPISODES)) \
+		$(if $(FINAL_EVAL_EPISODES),--final-eval-episodes $(FINAL_EVAL_EPISODES))
 
 figures: setup
 	$(PY) experiments/figures.py $(RUN)

@@ -110,6 +110,11 @@ PRESETS: dict[str, dict] = {
     "lambda2_0": {"zero_lambdas": (2,)},
     "lambda3_0": {"zero_lambdas": (3,)},
     "lambda4_0": {"zero_lambdas": (4,)},
+    # Beyond the paper: rows of B in the l1-ball of radius 1, so that sum_j B_jt w_j can be a
+    # real mixture of other tasks' actors, and kappa set so that Omega's parameter-space
+    # gradient equals the policy gradient in norm at the first curriculum position (measured
+    # on mt3, seed 0: omega_pull_ratio 0.0041 there at kappa=0.01, so kappa = 0.01 / 0.0041).
+    "transfer": {"radius": 1.0, "kappa": 2.5},
 }
 
 

@@ -194,8 +194,9 @@ def make_sac(
     def actor_step(state: SACState, critic_params, obs, key, reg_inputs):
         """Adam on the policy loss (scaled by the regulariser, plus its penalty if that is not
         decoupled), then the decoupled penalty step: `(actor_params, opt_state, L, E[log pi],
-        extra metrics)`. Extra metrics with a regulariser: `regulariser` (`c L + penalty`) and
-        `omega_grad_ratio` (`||c grad L + grad penalty|| / ||grad L||`)."""
+        extra metrics)`. Extra metrics with a regulariser: `regulariser` (`c L + penalty`),
+        `omega_grad_ratio` (`||c grad L + grad penalty|| / ||grad L||`) and `omega_pull_ratio`
+        (`||grad penalty|| / ||grad L||`: the parameter-space part alone)."""
         params = state.actor_params
         (p_loss, log_prob), g_policy = jax.value_and_grad(policy_loss_of, has_aux=True)(
             params, critic_params, state.log_alpha, obs, key, state.action_mask
@@ -214,10 +215,11 @@ def make_sac(
         if regulariser.decoupled:
             params = jax.tree.map(lambda w, g: w - cfg.lr * g, params, g_penalty)
         g_omega = jax.tree.map(lambda gl, gp: scale * gl + gp, g_policy, g_penalty)
+        policy_norm = jnp.maximum(optax.global_norm(g_policy), jnp.finfo(jnp.float32).tiny)
         extra = {
             "regulariser": scale * p_loss + penalty,
-            "omega_grad_ratio": optax.global_norm(g_omega)
-            / jnp.maximum(optax.global_norm(g_policy), jnp.finfo(jnp.float32).tiny),
+            "omega_grad_ratio": optax.global_norm(g_omega) / policy_norm,
+            "omega_pull_ratio": optax.global_norm(g_penalty) / policy_norm,
         }
         return params, opt_state, p_loss, log_prob, extra
 

@@ -261,6 +261,7 @@ DIAGNOSTIC_LABELS = {
     "actor_sq_norm": "actor ||w||^2",
     "actor_dead_units": "dead first-layer units (fraction)",
     "omega_grad_ratio": "||grad kappa Omega|| / ||grad L|| (curriculum)",
+    "omega_pull_ratio": "its parameter-space part / ||grad L||",
 }
 
 
@@ -291,7 +292,7 @@ def diagnostic_curves(runs, out: Path) -> dict | None:
             marker = "." if len(epochs) < 40 else None
             for t, name in enumerate(names):
                 ax.plot(epochs, mean[:, t], color=f"C{t % 10}", marker=marker, label=name)
-            if key == "omega_grad_ratio":
+            if key.startswith("omega_"):
                 ax.set_yscale("log")
             ax.set_title(DIAGNOSTIC_LABELS[key])
             ax.set_xlabel("epoch")

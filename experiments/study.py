@@ -109,7 +109,7 @@ def plan(args, out: Path) -> dict:
 def set_aside_if_unresumable(run_dir: Path) -> None:
     """A run directory with records but no checkpoint cannot be resumed: move it to
     `<dir>.interrupted-<time>` (nothing is deleted) so the run starts again."""
-    from camrl_jax.checkpoint import has_checkpoint
+    from camrl_jax.train import has_checkpoint
 
     if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
         stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")

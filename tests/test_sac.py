@@ -178,9 +178,7 @@ def test_decoupled_penalty_moves_a_zero_gradient_coordinate_by_exactly_lr_times_
     state, s, lr = sac.init(jax.random.key(0)), 0.5, TINY_SAC.lr
     expected = kernel_row0(state)
     for step in range(3):
-        state, _ = sac.update(
-            state, dead_input_batch(jax.random.key(step)), jax.random.key(9), s
-        )
+        state, _ = sac.update(state, dead_input_batch(jax.random.key(step)), jax.random.key(9), s)
         expected = expected - lr * (2 * s * expected)
         np.testing.assert_allclose(kernel_row0(state), expected, rtol=1e-6)
     mu = state.actor_opt_state[0].mu["params"]["MLP_0"]["Dense_0"]["kernel"][0]
@@ -218,6 +216,7 @@ def test_regulariser_metrics_and_only_the_actor_moves():
     scaled = make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(True, loss_scale=0.25))
     _, m3 = scaled.update(state, batch, key, jnp.float32(0.0))
     np.testing.assert_allclose(m3["omega_grad_ratio"], 0.25, rtol=1e-5)
+    np.testing.assert_allclose(m3["omega_pull_ratio"], 0.0, atol=1e-7)
     np.testing.assert_allclose(m3["regulariser"], 0.25 * m0["actor_loss"], rtol=1e-5)
     assert "omega_grad_ratio" not in m0
 
