@@ -55,13 +55,18 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-# The whole suite with jit disabled (the user's requirement), then the pure-function tests jitted;
-# TEST_WORKERS pytest processes in parallel (pytest-xdist; 1 = in this process).
+# The whole suite with jit disabled (the user's requirement), every `pure` test also jitted in
+# the same session (tests/conftest.py); one JAX compilation cache shared by the pytest workers
+# and every subprocess, removed afterwards. TEST_WORKERS pytest processes in parallel
+# (pytest-xdist; 1 = in this process).
 TEST_WORKERS ?= 2
 PYTEST := $(PY) -m pytest $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS))
 test: setup
+	@cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
+	export JAX_COMPILATION_CACHE_DIR=$$cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \
+		JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0 && \
+	echo "JAX_DISABLE_JIT=1 $(PYTEST) tests  (compilation cache: $$cache)" && \
 	JAX_DISABLE_JIT=1 $(PYTEST) tests
-	$(PYTEST) tests -m pure
 
 experiment: setup
 	$(PY) experiments/run.py $(EXPERIMENT_ARGS)

@@ -1,4 +1,11 @@
-"""Shared test helpers: tiny configs (T=3, batch 8, hidden 16) and a fake multi-task env."""
+"""Shared test helpers: tiny configs (T=3, batch 8, hidden 16) and a fake multi-task env, and the
+two variants of every `pure` test.
+
+`make test` runs the suite with jit disabled (the user's requirement: every op dispatches
+alone). Each test marked `pure` runs twice in that one session: `[eager]` as it is, and `[jit]`
+inside `jax.disable_jit(False)`, so the pure functions are also checked compiled. A test marked
+`jitted` enables jit itself (a trace count means nothing without it) and runs once.
+"""
 
 from __future__ import annotations
 
@@ -10,6 +17,22 @@ from camrl_jax.config import SACConfig, TrainConfig
 from camrl_jax.envs.base import StepResult, TaskEnv
 
 TINY_SAC = SACConfig(hidden=(16, 16), batch_size=8)
+JIT_VARIANTS = ("eager", "jit")
+
+
+def pytest_generate_tests(metafunc):
+    """Every `pure` test (not `jitted`) in its `JIT_VARIANTS`, see the module docstring."""
+    definition = metafunc.definition
+    if definition.get_closest_marker("pure") and not definition.get_closest_marker("jitted"):
+        metafunc.fixturenames.insert(0, "jit_variant")
+        metafunc.parametrize("jit_variant", JIT_VARIANTS, indirect=True)
+
+
+@pytest.fixture
+def jit_variant(request):
+    """Runs the test op by op (`eager`) or jitted (`jit`)."""
+    with jax.disable_jit(request.param == "eager"):
+        yield request.param
 
 
 def task(tree, t):
@@ -18,8 +41,10 @@ def task(tree, t):
 
 
 def tiny_train_config(**changes) -> TrainConfig:
+    """A run of seconds: sac (CAMRL's tests ask for it), 2 epochs of 8 steps on mt3's names."""
     base = dict(
         tasks="mt3",
+        algo="sac",
         epochs=2,
         steps_per_epoch=8,
         prefill=16,

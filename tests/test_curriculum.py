@@ -72,6 +72,7 @@ def test_positions_visit_every_task_once_and_keep_b_feasible():
     assert int(camrl.term_stats.count[0]) == T  # one record per position
 
 
+@pytest.mark.jitted
 def test_position_step_compiles_once_across_positions_and_epochs():
     with jax.disable_jit(False):
         _, agents, camrl = setup()

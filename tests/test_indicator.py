@@ -138,6 +138,7 @@ def test_curriculum_frequency_matches_i_mul(i_mul):
     assert bool(ind.choose_mode(jnp.float32(0.0), jnp.float32(0.0))) is False
 
 
+@pytest.mark.jitted
 def test_jitted_terms_do_not_retrace_across_epochs():
     chex.clear_trace_counter()
     counted = chex.assert_max_traces(ind.indicator_terms, n=1)

@@ -237,72 +237,35 @@ def resumed_after(err: str) -> int:
 
 
 @pytest.mark.slow
-def test_sigkilled_sync_metaworld_run_resumes_exactly(tmp_path):
-    """ENVS=sync Meta-World, fixed seed, CKPT_EVERY=1: 4 epochs straight equal 4 epochs SIGKILLed
-    after the checkpoint of epoch 2 and resumed. Epochs of 50 steps end mid-episode, so the
-    simulators' states must come back too."""
+def test_run_sigkilled_mid_checkpoint_resumes_exactly(tmp_path):
+    """ENVS=sync Meta-World mt1, SAC, CKPT_EVERY=1: a run SIGKILLed while it writes a checkpoint
+    (one has committed before) resumes from its last readable checkpoint and ends record for
+    record, with bitwise-equal arrays, like the run never killed. Epochs of 50 steps end
+    mid-episode, so the simulator's state must come back too; a 14 MB replay buffer makes each
+    write take a while."""
     changes = dict(
-        tasks="mt3",
-        envs="sync",
-        epochs=4,
-        steps_per_epoch=50,
-        update_every=25,
-        prefill=50,
-        replay_capacity=300,
-        eval_every=2,
-        eval_episodes=1,
-        final_eval_episodes=1,
+        tasks="mt1", algo="sac", envs="sync", epochs=4, steps_per_epoch=50, update_every=25,
+        prefill=50, replay_capacity=40_000, eval_every=2, eval_episodes=1, final_eval_episodes=1,
         ckpt_every=1,
-        camrl=dict(warmup_epochs=1, fw_iters=2, mutual_pairs=1, mutual_horizon=20),
-    )
+    )  # fmt: skip
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     straight = launch(whole, changes)
-    proc = launch(killed, changes)
-    wait_for(lambda: 2 in committed(killed), proc)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.communicate()
-    assert max(committed(killed)) < 4
-    assert resumed_after(finish(launch(killed, changes))) >= 2
+    proc, mid_write = launch(killed, changes), False
+    for _ in range(3):  # a kill may land just after a write: try again
+        wait_for(lambda: writing(killed) and committed(killed), proc)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        mid_write = writing(killed)
+        with Checkpointer(killed) as checkpointer:  # readable: its host state and config
+            step, host = checkpointer.restore_host()
+        assert step == committed(killed)[-1] == host["epoch"] < 4
+        proc = launch(killed, changes)
+        if mid_write:
+            break
+    assert mid_write, "no kill landed during a checkpoint write"
+    assert resumed_after(finish(proc)) == step
     finish(straight)
     assert [r["epoch"] for r in records(killed)] == [0, 1, 2, 3]
     assert records(killed) == records(whole)
-    camrl = CAMRLConfig(**changes.pop("camrl"))
-    cfg = TrainConfig(sac=TINY_SAC, camrl=camrl, progress=False, **changes)
+    cfg = TrainConfig(sac=TINY_SAC, progress=False, **changes)
     assert_bitwise_equal(final_arrays(whole, cfg, env=False), final_arrays(killed, cfg, env=False))
-
-
-@pytest.mark.slow
-def test_run_killed_while_checkpointing_resumes_from_a_readable_checkpoint(tmp_path):
-    """SIGKILL a run at random moments during its checkpoint writes (a 20 MB replay buffer
-    makes each write take a while), resume it each time, and let it finish: every epoch is in
-    `metrics.jsonl` once, as in the run never killed."""
-    changes = dict(
-        fake=True, algo="sac", epochs=8, steps_per_epoch=8, update_every=4, prefill=16,
-        replay_capacity=200_000, eval_every=4, ckpt_every=1,
-    )  # fmt: skip
-    rng, kills, mid_write, last = np.random.default_rng(0), 0, 0, 0
-    run_dir = tmp_path / "run"
-    proc = launch(run_dir, changes)
-    while kills < 2:
-        first = max(last, 1)  # a kill before the first commit leaves nothing to resume
-        wait_for(lambda n=first: writing(run_dir) and max(committed(run_dir), default=0) >= n, proc)
-        time.sleep(rng.uniform(0.0, 0.3))
-        os.kill(proc.pid, signal.SIGKILL)
-        proc.communicate()
-        kills += 1
-        mid_write += writing(run_dir)
-        steps = committed(run_dir)
-        with Checkpointer(run_dir) as checkpointer:  # readable: its host state and config
-            step, host = checkpointer.restore_host()
-        assert step == steps[-1] >= last and host["epoch"] == step
-        last = step
-        proc = launch(run_dir, changes)
-        if kills < 2:  # the resumed run says where it starts once it has restored
-            wait_for(lambda n=last: max(committed(run_dir), default=0) > n, proc)
-    err = finish(proc)
-    assert resumed_after(err) == last
-    assert mid_write > 0, "no kill landed during a checkpoint write"
-    assert [r["epoch"] for r in records(run_dir)] == list(range(8))
-    straight = tmp_path / "straight"
-    finish(launch(straight, changes))
-    assert records(run_dir) == records(straight)

@@ -12,10 +12,10 @@ from camrl_jax.camrl import stats as st
 pytestmark = pytest.mark.pure
 
 
-@pytest.fixture(params=["eager", "jit"])
-def maybe_jit(request):
-    """Calls the function as is, or jitted (a no-op under JAX_DISABLE_JIT=1)."""
-    return (lambda fn: fn) if request.param == "eager" else jax.jit
+@pytest.fixture
+def maybe_jit():
+    """`jax.jit`: compiled in a test's `[jit]` variant, op by op in its `[eager]` one."""
+    return jax.jit
 
 
 def record(values, masks, maybe_jit):
