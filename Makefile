@@ -60,7 +60,7 @@ $(STAMP): pyproject.toml
 # and every subprocess, removed afterwards. TEST_WORKERS pytest processes in parallel
 # (pytest-xdist; 1 = in this process).
 TEST_WORKERS ?= 2
-PYTEST := $(PY) -m pytest $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS))
+PYTEST := $(PY) -m pytest $(if $(filter-out 1,$(TEST_WORKERS)),-n $(TEST_WORKERS) --dist loadgroup)
 test: setup
 	@cache=$$(mktemp -d) && trap 'rm -rf "$$cache"' EXIT && \
 	export JAX_COMPILATION_CACHE_DIR=$$cache JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 \

@@ -28,6 +28,19 @@ def pytest_generate_tests(metafunc):
         metafunc.parametrize("jit_variant", JIT_VARIANTS, indirect=True)
 
 
+# The costliest files first (measured with --durations), so that the two pytest-xdist workers
+# end together; the rest in file order.
+HEAVIEST_FIRST = (
+    "test_device_train", "test_envs_brax", "test_resume", "test_camrl_trainer", "test_sharding",
+    "test_algorithms", "test_suites", "test_train", "test_shared_sac", "test_distral",
+)  # fmt: skip
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(HEAVIEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
+
+
 @pytest.fixture
 def jit_variant(request):
     """Runs the test op by op (`eager`) or jitted (`jit`)."""

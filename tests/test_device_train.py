@@ -20,7 +20,7 @@ from camrl_jax.device_train import OnDeviceCAMRLTrainer, OnDeviceTrainer
 from camrl_jax.envs.brax import make_brax_env
 from camrl_jax.train import Trainer, make_trainer
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("brax")]  # one worker compiles Brax
 
 
 @pytest.fixture(autouse=True)

@@ -192,8 +192,9 @@ def test_mt10_built_like_make_vec(monkeypatch: pytest.MonkeyPatch) -> None:
     upstream = gym.make_vec(
         "Meta-World/MT10", vector_strategy="sync", seed=seed, autoreset_mode=AutoresetMode.SAME_STEP
     ).env_fns
+    mw._benchmark.cache_clear()
+    ours = mw._env_fns("mt10", seed)  # draws from the same benchmark
     monkeypatch.undo()
-    ours = mw._env_fns("mt10", seed)
     assert len(ours) == len(upstream) == 10
     for up, mine in zip(upstream, ours, strict=True):
         assert (mine.func, mine.args, mine.keywords) == (up.func, up.args, up.keywords)

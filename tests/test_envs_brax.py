@@ -40,6 +40,8 @@ from camrl_jax.envs.registry import ANT_DIR_TASKS, CHEETAH_VEL_TASKS
 DIMS = {"cheetah-vel": (10, 17, 6), "ant-dir": (8, 27, 8)}  # T, obs_dim, act_dim
 SHORT = 3  # episode length of the stepping tests: the time limit comes after 3 steps
 
+pytestmark = pytest.mark.xdist_group("brax")  # one worker compiles Brax
+
 
 def _plain(tree):
     """`tree` with PRNG key leaves as their uint32 data (comparable with numpy)."""

@@ -14,7 +14,7 @@ Each env is wrapped in a `camrl_jax.envs.snapshot.SnapshotWrapper`, so `get_stat
 from __future__ import annotations
 
 from collections.abc import Callable
-from functools import partial
+from functools import lru_cache, partial
 from typing import Any
 
 import gymnasium as gym
@@ -29,6 +29,13 @@ from camrl_jax.envs.registry import TASK_SETS, canonical_name
 _BENCHMARKS = {"mt10": "MT10", "mt50": "MT50"}  # metaworld's benchmark classes
 
 
+@lru_cache(maxsize=4)
+def _benchmark(name: str, seed: int):
+    """metaworld's MT10 / MT50 benchmark of `seed` (drawing its goals takes 6 s and 30 s), built
+    once per process."""
+    return getattr(metaworld, _BENCHMARKS[name])(seed=seed)
+
+
 def _env_fns(name: str, seed: int) -> list[Callable[[], gym.Env]]:
     """One constructor per task of registered task set `name`, unwrapped.
 
@@ -37,7 +44,7 @@ def _env_fns(name: str, seed: int) -> list[Callable[[], gym.Env]]:
     ``seed``, every env seeded with ``seed``. Subsets: ``make_mt_envs(task, seed=seed + idx)``.
     """
     if name in _BENCHMARKS:
-        benchmark = getattr(metaworld, _BENCHMARKS[name])(seed=seed)
+        benchmark = _benchmark(name, seed)
         classes = benchmark.train_classes
         return [
             partial(
