@@ -31,20 +31,57 @@ DISTRAL_GRID ?=
 BASELINE ?=
 # make figures: one or more run directories (seeds of one configuration)
 RUN ?=
+# any further run.py flags, e.g. ARGS="--batch-size 256 --prefill 1000"
+ARGS ?=
+
+# Every variable a user may set on make's command line; any other is refused (a typo such as
+# EPOCH=3 would otherwise run the defaults). `make help` lists them.
+USER_VARS := TASKS ALGO EPOCHS SEED SEEDS OUT ENVS PRESET PRIOR KAPPA RADIUS OMEGA_THROUGH_ADAM \
+	CURRICULUM CKPT_EVERY RESUME DEVICES OVERLAP EVAL_EPISODES FINAL_EVAL_EPISODES ALGOS PRESETS \
+	DISTRAL_GRID BASELINE RUN ARGS TEST_WORKERS PYTHON
+BOOLEAN_VARS := OMEGA_THROUGH_ADAM RESUME OVERLAP DISTRAL_GRID
+# (MAKEOVERRIDES splits a value with spaces into more words: only NAME=... words count)
+given_vars := $(filter-out -%,$(foreach v,$(MAKEOVERRIDES),\
+	$(if $(findstring =,$(v)),$(firstword $(subst =, ,$(subst :=,=,$(v)))))))
+unknown_vars := $(filter-out $(USER_VARS),$(given_vars))
+ifneq ($(strip $(unknown_vars)),)
+$(error unknown variable $(unknown_vars); valid ones: $(USER_VARS) (see make help))
+endif
+$(foreach v,$(BOOLEAN_VARS),$(if $(filter-out 1 0 true false yes no,$($(v))),\
+	$(error invalid $(v)=$($(v)); it takes 1, 0, true, false, yes or no)))
+is_true = $(filter 1 true yes,$(1))
+is_false = $(filter 0 false no,$(1))
 
 COMMON_ARGS = --tasks $(TASKS) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(OUT),--out $(OUT)) \
 	$(if $(ENVS),--envs $(ENVS)) $(if $(PRESET),--preset $(PRESET)) $(if $(PRIOR),--prior $(PRIOR)) \
 	$(if $(CURRICULUM),--curriculum $(CURRICULUM)) \
 	$(if $(KAPPA),--kappa $(KAPPA)) $(if $(RADIUS),--radius $(RADIUS)) \
-	$(if $(filter 1,$(OMEGA_THROUGH_ADAM)),--omega-through-adam) \
+	$(if $(call is_true,$(OMEGA_THROUGH_ADAM)),--omega-through-adam) \
 	$(if $(EVAL_EPISODES),--eval-episodes $(EVAL_EPISODES)) \
 	$(if $(FINAL_EVAL_EPISODES),--final-eval-episodes $(FINAL_EVAL_EPISODES))
 EXPERIMENT_ARGS = $(COMMON_ARGS) --algo $(ALGO) $(if $(SEED),--seed $(SEED)) \
 	$(if $(filter-out 1,$(SEEDS)),--seeds $(SEEDS)) $(if $(CKPT_EVERY),--ckpt-every $(CKPT_EVERY)) \
-	$(if $(filter 1,$(RESUME)),--resume) $(if $(DEVICES),--devices $(DEVICES)) \
-	$(if $(filter 0,$(OVERLAP)),--no-overlap)
+	$(if $(call is_true,$(RESUME)),--resume) $(if $(DEVICES),--devices $(DEVICES)) \
+	$(if $(call is_false,$(OVERLAP)),--no-overlap) $(ARGS)
 
-.PHONY: setup test experiment compare study figures bench lint format clean
+.PHONY: help setup test experiment compare study figures bench lint format clean
+
+help:
+	@echo "make experiment   train one run (default: CAMRL on MT10, 150 epochs); writes runs/<name>/"
+	@echo "make test         the test suite (jit disabled; pure tests also jitted)"
+	@echo "make compare      several algorithms / presets, same tasks, seeds and budget; tables"
+	@echo "make study        the pre-registered CAMRL-against-SAC study (TASKS=mt3 EPOCHS=30 SEEDS=5)"
+	@echo "make figures      figures of RUN=\"<run> [<run> ...]\""
+	@echo "make bench        update and end-to-end throughput benchmarks"
+	@echo "make lint|format  ruff; make setup: the .venv; make clean: remove it"
+	@echo ""
+	@echo "variables (empty = the default of camrl_jax.config; booleans take 1/0, true/false, yes/no):"
+	@echo "  TASKS=$(TASKS)  ALGO=$(ALGO)  EPOCHS=(150)  SEED=(0)  SEEDS=$(SEEDS)  OUT=(runs/...)"
+	@echo "  ENVS=(async)  PRESET=(default)  PRIOR=()  KAPPA=(preset)  RADIUS=(preset)"
+	@echo "  OMEGA_THROUGH_ADAM=(0)  CURRICULUM=(suite default)  CKPT_EVERY=(about 10 min)"
+	@echo "  RESUME=(0)  DEVICES=(all that divide T)  OVERLAP=(1)  EVAL_EPISODES=(10)"
+	@echo "  FINAL_EVAL_EPISODES=(50)  ALGOS=$(ALGOS)  PRESETS=()  DISTRAL_GRID=(0)  BASELINE=()"
+	@echo "  RUN=()  TEST_WORKERS=$(TEST_WORKERS)  ARGS=(more run.py flags: .venv/bin/python experiments/run.py --help)"
 
 setup: $(STAMP)
 
@@ -73,7 +110,7 @@ experiment: setup
 
 compare: setup
 	$(PY) experiments/compare.py $(COMMON_ARGS) --algos $(ALGOS) --seeds $(SEEDS) \
-		$(if $(PRESETS),--presets $(PRESETS)) $(if $(filter 1,$(DISTRAL_GRID)),--distral-grid) \
+		$(if $(PRESETS),--presets $(PRESETS)) $(if $(call is_true,$(DISTRAL_GRID)),--distral-grid) \
 		$(if $(BASELINE),--baseline $(BASELINE))
 
 # make study: its own defaults (TASKS=mt3 EPOCHS=30 SEEDS=5) unless given on the command line

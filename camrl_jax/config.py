@@ -133,7 +133,7 @@ def preset(name: str, **changes) -> CAMRLConfig:
 class TrainConfig:
     """One training run: suite, algorithm, budget, evaluation and output."""
 
-    tasks: str = "mt10"  # task set name (see camrl_jax.envs.TASK_SETS)
+    tasks: str = "mt10"  # task set name (camrl_jax.envs.TASK_SETS) or a list of task names
     algo: str = "camrl"  # one of ALGOS
     epochs: int = 150  # each epoch = `steps_per_epoch` env steps per task
     steps_per_epoch: int = 500  # K; one Meta-World episode
@@ -172,10 +172,14 @@ def _positive(name: str, value, allow_zero: bool = False) -> None:
 
 def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
     """Check every field; return `cfg` unchanged or raise `ConfigError` naming the bad value."""
-    if task_set_names and cfg.tasks.lower() not in task_set_names:
-        raise ConfigError(
-            f"unknown task set {cfg.tasks!r}; valid choices: {', '.join(task_set_names)}"
-        )
+    from camrl_jax.envs.registry import UnknownTaskSetError, get_task_set  # pure data
+
+    try:
+        suite = get_task_set(cfg.tasks).suite
+    except UnknownTaskSetError as e:
+        if task_set_names:  # callers that build environments pass the registered names
+            raise ConfigError(str(e)) from None
+        suite = ""
     if cfg.algo not in ALGOS:
         raise ConfigError(f"unknown algorithm {cfg.algo!r}; valid choices: {', '.join(ALGOS)}")
     if cfg.envs not in ENV_STRATEGIES:
@@ -183,7 +187,7 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             f"unknown env strategy {cfg.envs!r}; valid choices: {', '.join(ENV_STRATEGIES)}"
         )
     _choice("curriculum", cfg.curriculum, CURRICULA)
-    if cfg.curriculum == "mrcl" and not cfg.tasks.lower().startswith("minigrid"):
+    if cfg.curriculum == "mrcl" and suite != "minigrid":
         raise ConfigError(
             f"curriculum 'mrcl' is MiniGrid's mastering-rate teacher; task set {cfg.tasks!r} "
             "takes curriculum 'none' (or leave it empty)"

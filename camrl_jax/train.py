@@ -45,7 +45,7 @@ from camrl_jax.checkpoint import (
     set_rng_state,
 )
 from camrl_jax.config import ALGOS, ConfigError, TrainConfig, replay_capacity_for, validate
-from camrl_jax.envs import TASK_SETS, TaskEnv, make_env
+from camrl_jax.envs import TASK_SETS, TaskEnv, UnknownTaskSetError, get_task_set, make_env
 from camrl_jax.evaluate import evaluate
 from camrl_jax.logging import RunLogger, provenance
 from camrl_jax.results import write_results
@@ -76,11 +76,13 @@ class NonFiniteError(RuntimeError):
 
 
 def run_dir_for(cfg: TrainConfig) -> Path:
-    """`cfg.out`, or `runs/<tasks>-<algo>-seed<seed>-<timestamp>`."""
+    """`cfg.out`, or `runs/<tasks>-<algo>-seed<seed>-<timestamp>` (a task list's names joined
+    by `+`)."""
     if cfg.out:
         return Path(cfg.out)
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{cfg.tasks}-{cfg.algo}-seed{cfg.seed}-{stamp}"
+    tasks = "+".join(x.strip() for x in cfg.tasks.split(","))
+    return Path("runs") / f"{tasks}-{cfg.algo}-seed{cfg.seed}-{stamp}"
 
 
 def has_checkpoint(run_dir: Path) -> bool:
@@ -91,15 +93,56 @@ def has_checkpoint(run_dir: Path) -> bool:
     )
 
 
+RUN_MARKER = ".camrl_jax-run"  # the first file of every run directory: `is_run_dir` looks for it
+
+
+def is_run_dir(run_dir: Path) -> bool:
+    """Whether `run_dir` holds a run of this project: its `RUN_MARKER`, or (a run written before
+    the marker existed) a committed checkpoint or a `config.json` of this project's form."""
+    run_dir = Path(run_dir)
+    if (run_dir / RUN_MARKER).is_file() or has_checkpoint(run_dir):
+        return True
+    try:
+        config = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(config, dict) and {"config", "task_names"} <= set(config)
+
+
 def check_run_dir(run_dir: Path) -> Path:
-    """Refuse a directory that holds a run without a checkpoint (one with a checkpoint is
-    resumed instead), so no saved data is overwritten."""
+    """Refuse an OUT that is not safe to write into, before anything is written: a file, a
+    directory that holds something other than a run of this project (naming what it holds), or
+    one that holds a run without a checkpoint (a run with a checkpoint is resumed instead)."""
+    run_dir = Path(run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ConfigError(f"OUT '{run_dir}' is a file, not a directory; give a new or empty one")
+    entries = sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else []
+    if entries and not is_run_dir(run_dir):
+        shown = ", ".join(entries[:5]) + (
+            f" and {len(entries) - 5} more" if len(entries) > 5 else ""
+        )
+        raise ConfigError(
+            f"OUT '{run_dir}' holds files that are not a camrl_jax run ({shown}); give a new or "
+            "empty directory (nothing was written)"
+        )
     if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
         raise ConfigError(
             f"run directory '{run_dir}' already holds a run but no checkpoint to resume from; "
             "choose another OUT"
         )
     return run_dir
+
+
+def claim_run_dir(run_dir: Path) -> None:
+    """Create `run_dir` (checked by `check_run_dir`) and write its `RUN_MARKER`; a directory
+    that cannot be created is refused with the reason."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        marker = run_dir / RUN_MARKER
+        if not marker.exists():
+            marker.write_text(json.dumps({"project": "camrl_jax"}) + "\n", encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"cannot create the run directory '{run_dir}': {e.strerror}") from None
 
 
 class EpisodeStats:
@@ -215,7 +258,7 @@ class Trainer:
                 f"the suites {', '.join(MULTI_PROCESS_SUITES)}; got algo {self.cfg.algo!r} on "
                 f"{self.cfg.tasks!r} (run it in one process)"
             )
-        names = tuple(getattr(env, "all_task_names", ())) or TASK_SETS[self.cfg.tasks.lower()].tasks
+        names = tuple(getattr(env, "all_task_names", ())) or get_task_set(self.cfg.tasks).tasks
         return names, distributed.process_task_slice(len(names))
 
     def _default_devices(self) -> int:
@@ -472,6 +515,8 @@ class Trainer:
         run_dir = check_run_dir(Path(run_dir))
         resumed = has_checkpoint(run_dir)
         distributed.barrier("run directory checked")  # before process 0 writes into it
+        if distributed.is_main():
+            claim_run_dir(run_dir)
         checkpointer = Checkpointer(run_dir)
         try:
             if resumed:
@@ -665,7 +710,10 @@ def make_trainer(cfg: TrainConfig, env: TaskEnv | None = None, **kwargs) -> Trai
 
 
 def _suite(cfg: TrainConfig) -> str:
-    return TASK_SETS[cfg.tasks.lower()].suite if cfg.tasks.lower() in TASK_SETS else ""
+    try:
+        return get_task_set(cfg.tasks).suite
+    except UnknownTaskSetError:
+        return ""
 
 
 def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
@@ -675,6 +723,8 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
         raise ConfigError("a multi-process run needs OUT: every process writes the same run")
     run_dir = check_run_dir(run_dir_for(validate(cfg, tuple(TASK_SETS))))
     capacity = saved_replay_capacity(cfg, run_dir) if has_checkpoint(run_dir) else None
+    if distributed.is_main():
+        claim_run_dir(run_dir)
     trainer = make_trainer(cfg, env, replay_capacity=capacity)
     try:
         return trainer.run(run_dir)

@@ -217,7 +217,7 @@ def parse_compare_args(argv=None):
 def main(argv=None) -> int:
     args = parse_compare_args(argv)
     from camrl_jax.config import ConfigError
-    from camrl_jax.envs import TASK_SETS
+    from camrl_jax.envs import get_task_set
 
     stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = Path(args.out or f"runs/compare-{args.tasks}-{stamp}")
@@ -244,7 +244,7 @@ def main(argv=None) -> int:
     except TableError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    suite = TASK_SETS[args.tasks.lower()].suite
+    suite = get_task_set(args.tasks).suite
     columns = algorithm_columns(args)
     algos = {c: r for c, r in runs.items() if c in columns}
     presets = {c[len(ABLATION_PREFIX) :]: r for c, r in runs.items() if c not in algos}

@@ -53,7 +53,7 @@ from camrl_jax.aggregate import (
     performance_profiles,
 )
 from camrl_jax.config import config_differences
-from camrl_jax.envs.registry import TASK_SETS
+from camrl_jax.envs.registry import suite_of_tasks
 
 LABELS = {
     "eval_success": "evaluation success rate",
@@ -85,8 +85,7 @@ def check_same_settings(runs: list[Run]) -> None:
 
 def has_success(run: Run) -> bool:
     """Whether the run's suite sets a success flag (Meta-World, MiniGrid)."""
-    task_set = TASK_SETS.get(str(run.config.get("config", {}).get("tasks", "")).lower())
-    return task_set is not None and task_set.suite in SUCCESS_SUITES
+    return suite_of_tasks(str(run.config.get("config", {}).get("tasks", ""))) in SUCCESS_SUITES
 
 
 def _stack(runs: list[Run], key: str, x: str):

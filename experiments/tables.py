@@ -38,7 +38,7 @@ from camrl_jax.aggregate import (
     mean_se,
     summarize_over_tasks,
 )
-from camrl_jax.envs.registry import TASK_SETS
+from camrl_jax.envs.registry import TASK_SETS, suite_of_tasks
 from camrl_jax.table import (
     Table,
     comparison_caption,
@@ -347,8 +347,7 @@ def rebuild(out: Path, baseline: str = "", reps: int = BOOTSTRAP_REPS) -> str:
         if r.task_names != names:
             raise TableError(f"{out / name} has tasks {r.task_names}; {out / first} has {names}")
     config = runs[first].config.get("config", {})
-    task_set = TASK_SETS.get(str(config.get("tasks", "")).lower())
-    suite = task_set.suite if task_set else None
+    suite = suite_of_tasks(str(config.get("tasks", "")))
     algos = {k: r for k, r in runs.items() if not k.startswith(ABLATION_PREFIX)}
     presets = {
         k[len(ABLATION_PREFIX) :]: r for k, r in runs.items() if k.startswith(ABLATION_PREFIX)

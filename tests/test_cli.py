@@ -110,7 +110,15 @@ def test_paper_preset_is_the_papers_protocol():
     args = run.parse_args(["--preset", "paper"])
     cfg = run.config_from_args(args)
     assert cfg.epochs == 10_000 and run.seeds_of(args) == 5
-    assert cfg.camrl == run.config_from_args(run.parse_args([])).camrl  # the paper's values
+    # the paper's values, written out (section 4 and the appendix; SPEC sections 2-7)
+    paper = dict(
+        warmup_epochs=10, a=1000.0, b=1 / 40, c=2.0, d=200.0, mu1=0.01, mu2=0.01, radius=0.05,
+        kappa=0.01, fw_iters=10, weights="kendall", zero_lambdas=(), always_curriculum=False,
+        similarity="critic_cosine", mutual_pairs=3, mutual_episodes=1, mutual_horizon=200,
+    )  # fmt: skip
+    assert {k: getattr(cfg.camrl, k) for k in paper} == paper
+    assert not cfg.camrl.omega_through_adam  # SPEC section 6's decision
+    assert run.config_from_args(run.parse_args([])).camrl == cfg.camrl  # and the defaults
     args = run.parse_args(["--preset", "paper", "--epochs", "3", "--seeds", "2"])
     assert run.config_from_args(args).epochs == 3 and run.seeds_of(args) == 2
 
@@ -124,3 +132,32 @@ def test_resume_finds_the_newest_matching_run(tmp_path, monkeypatch):
     cfg = run.config_from_args(run.parse_args(["--tasks", "mt3", "--algo", "sac"]))
     assert run.latest_run(cfg, seeds=1) == Path("runs/mt3-sac-seed0-20260102-000000")
     assert run.latest_run(cfg, seeds=2) == Path("runs/mt3-sac-20260105-000000")
+
+
+def make_dry_run(*variables: str) -> subprocess.CompletedProcess:
+    """`make -n experiment <variables>`: what make would run, nothing run."""
+    return subprocess.run(
+        ["make", "-n", "experiment", *variables], cwd=ROOT, capture_output=True, text=True
+    )
+
+
+@pytest.mark.parametrize(
+    ("variable", "words"),
+    [
+        ("EPOCH=3", ["unknown variable EPOCH", "EPOCHS"]),
+        ("RESUME=maybe", ["invalid RESUME=maybe", "yes or no"]),
+        ("OVERLAP=off", ["invalid OVERLAP=off"]),
+    ],
+)
+def test_make_refuses_unknown_variables_and_bad_booleans(variable, words):
+    result = make_dry_run(variable)
+    assert result.returncode == 2 and "run.py" not in result.stdout
+    for word in words:
+        assert word in result.stderr
+
+
+def test_make_maps_booleans_and_forwards_args():
+    assert "--resume" in make_dry_run("RESUME=yes").stdout
+    assert "--resume" not in make_dry_run("RESUME=no").stdout
+    assert "--no-overlap" in make_dry_run("OVERLAP=false").stdout
+    assert make_dry_run("ARGS=--prefill 7").stdout.rstrip().endswith("--prefill 7")

@@ -227,7 +227,9 @@ def test_step_is_the_loop_of_step_one_and_step_task_changes_one_slice(cheetah) -
                 _assert_trees(_slice(cheetah.env_state, other), _slice(state0, other))
 
 
-def test_adapter_step_equals_device_step(cheetah) -> None:
+def test_adapter_step_wraps_the_device_step_in_host_arrays_of_its_dtypes(cheetah) -> None:
+    """The host adapter's `step` is the device step (the same jitted function) with every
+    output a host numpy array of the device output's dtype and value: wrapping and dtypes."""
     cheetah.reset()
     state0, actions = cheetah.env_state, _actions(cheetah, seed=3)
     res = cheetah.step(actions)

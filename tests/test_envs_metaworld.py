@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import types
 from collections.abc import Iterator
 
 import gymnasium as gym
@@ -70,14 +71,55 @@ def test_registry_contents_and_order() -> None:
     assert get_task_set(" MT3 ") is TASK_SETS["mt3"]
 
 
-@pytest.mark.parametrize("bad", ["mt11", "", "reach-v3"])
-def test_unknown_task_set_error(bad: str) -> None:
-    expected = f"unknown task set {bad!r}; valid choices: {', '.join(TASK_SETS)}"
-    assert "mt10, mt50, minigrid9" in expected
+@pytest.mark.parametrize(
+    ("bad", "words"),
+    [
+        ("mt11", ["'mt11'", "closest: mt1, mt10", "mt10, mt50, minigrid9"]),
+        ("", ["unknown task set ''", "a comma-separated list of task names"]),
+        ("reach-v2", ["'reach-v2'", "closest: reach-v3"]),
+        ("reach-v3,MiniGrid-Empty-16x16-v0", ["mix the suites metaworld, minigrid"]),
+        ("reach-v3,Reach-V3", ["name a task twice"]),
+    ],
+)
+def test_unknown_task_set_error(bad: str, words: list[str]) -> None:
     with pytest.raises(UnknownTaskSetError) as info:
         make_env(bad, seed=0, vector_strategy="sync")
-    assert str(info.value) == expected
+    for word in words:
+        assert word in str(info.value)
     assert isinstance(info.value, ValueError)
+
+
+def test_a_task_list_is_a_task_set_in_its_order() -> None:
+    ts = get_task_set(" Reach-Wall-v3, coffee-button-v3 ")
+    assert ts == ("metaworld", ("reach-wall-v3", "coffee-button-v3"))
+    assert get_task_set("push-v3").tasks == ("push-v3",)  # one task
+    grid = "MiniGrid-Empty-16x16-v0,MiniGrid-DoorKey-8x8-v0"
+    assert get_task_set(grid.lower()) == ("minigrid", tuple(grid.split(",")))
+
+
+def test_a_task_list_draws_its_goals_from_mt50(monkeypatch) -> None:
+    """A listed task's env is MT50's env of that task (its goals, seed, one-hot off), in the
+    list's order; MT50 itself (30 s to draw) is stood in for by the two tasks' own goals."""
+    import camrl_jax.envs.metaworld as mw
+
+    tasks = ("coffee-button-v3", "reach-wall-v3")
+    ones = [metaworld.MT1(t, seed=3) for t in tasks]
+
+    stand_in = types.SimpleNamespace(
+        train_classes={t: m.train_classes[t] for t, m in zip(tasks, ones, strict=True)},
+        train_tasks=[task for m in ones for task in m.train_tasks],
+    )
+    monkeypatch.setattr(mw, "_benchmark", lambda name, seed: stand_in if name == "mt50" else None)
+    fns = mw._env_fns(",".join(tasks), 3)
+    for env_id, (fn, task) in enumerate(zip(fns, tasks, strict=True)):
+        assert fn.keywords["env_cls"] is stand_in.train_classes[task]
+        assert [t.env_name for t in fn.keywords["tasks"]] == [task] * 50
+        assert (fn.keywords["env_id"], fn.keywords["num_tasks"], fn.keywords["seed"]) == (
+            env_id, 2, 3,
+        )  # fmt: skip
+    with make_env(",".join(tasks), seed=3, vector_strategy="sync") as env:
+        assert env.task_names == tasks
+        _assert_batched(env.step(env.random_actions(np.random.default_rng(0))), 2)
 
 
 def test_bad_vector_strategy() -> None:

@@ -36,7 +36,7 @@ from camrl_jax.checkpoint import (
 )
 from camrl_jax.config import CAMRLConfig, ConfigError, TrainConfig
 from camrl_jax.envs.base import TaskEnv
-from camrl_jax.train import WALL_CLOCK_FIELDS, keep_metrics_before, make_trainer, train
+from camrl_jax.train import RUN_MARKER, WALL_CLOCK_FIELDS, keep_metrics_before, make_trainer, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_CAMRL = CAMRLConfig(warmup_epochs=1, fw_iters=2, mutual_pairs=1, mutual_horizon=5)
@@ -149,6 +149,7 @@ def test_checkpoint_of_another_config_is_refused(tmp_path):
 
 
 def test_run_without_checkpoint_is_not_overwritten(tmp_path):
+    (tmp_path / RUN_MARKER).write_text("{}")
     (tmp_path / "metrics.jsonl").write_text('{"epoch": 0}\n')
     with pytest.raises(ConfigError, match="no checkpoint to resume from; choose another OUT"):
         train(config(tmp_path), fake_env())

@@ -35,7 +35,7 @@ import numpy as np
 
 from camrl_jax.envs.base import MissingDependencyError, check_vector_strategy
 from camrl_jax.envs.gym_vector import GymVectorTaskEnv, make_vector_env
-from camrl_jax.envs.registry import TASK_SETS, canonical_name
+from camrl_jax.envs.registry import canonical_name, get_task_set
 from camrl_jax.nets import first_conv_pixels
 
 FRAME_SHAPE: tuple[int, int, int] = (210, 160, 3)  # ALE's RGB frame
@@ -107,7 +107,7 @@ def make_atari_env(
     """
     check_vector_strategy(vector_strategy)
     key = canonical_name(name)
-    task_set = TASK_SETS[key]
+    task_set = get_task_set(key)
     if task_set.suite != "atari":
         raise ValueError(f"task set {name!r} belongs to suite {task_set.suite!r}, not atari")
     if not isinstance(max_episode_steps, (int, np.integer)) or max_episode_steps < 1:

@@ -40,7 +40,7 @@ from brax.envs.base import State as BraxState
 
 from camrl_jax.envs import snapshot
 from camrl_jax.envs.base import StepResult, TaskEnv
-from camrl_jax.envs.registry import TASK_SETS, canonical_name
+from camrl_jax.envs.registry import canonical_name, get_task_set
 
 CHEETAH_TARGET_VELOCITIES: tuple[float, ...] = tuple(0.5 + t * 2.5 / 9 for t in range(10))
 """cheetah-vel task t's target forward velocity (m/s), in `registry.CHEETAH_VEL_TASKS` order."""
@@ -103,8 +103,9 @@ class DeviceEnv(NamedTuple):
 def _brax_set_name(name: str) -> str:
     """Canonical registry key of brax task set `name`; ValueError for any other set."""
     key = canonical_name(name)
-    if TASK_SETS[key].suite != "brax":
-        raise ValueError(f"task set {name!r} belongs to suite {TASK_SETS[key].suite!r}, not brax")
+    suite = get_task_set(key).suite
+    if suite != "brax":
+        raise ValueError(f"task set {name!r} belongs to suite {suite!r}, not brax")
     return key
 
 
@@ -129,7 +130,7 @@ def make_device_env(
 @functools.cache
 def _build_device_env(key: str, backend: str, episode_length: int) -> DeviceEnv:
     """`make_device_env` for a canonical task-set key and checked arguments (cached)."""
-    tasks = TASK_SETS[key].tasks
+    tasks = get_task_set(key).tasks
     if key == "cheetah-vel":
         env = brax_half_cheetah.Halfcheetah(backend=backend)
         params = np.asarray(CHEETAH_TARGET_VELOCITIES, np.float32)  # [T]

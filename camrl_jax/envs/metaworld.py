@@ -24,15 +24,15 @@ import numpy as np
 from camrl_jax.envs import snapshot
 from camrl_jax.envs.base import check_vector_strategy
 from camrl_jax.envs.gym_vector import GymVectorTaskEnv, make_vector_env
-from camrl_jax.envs.registry import TASK_SETS, canonical_name
+from camrl_jax.envs.registry import TASK_SETS, canonical_name, get_task_set
 
 _BENCHMARKS = {"mt10": "MT10", "mt50": "MT50"}  # metaworld's benchmark classes
 
 
 @lru_cache(maxsize=4)
 def _benchmark(name: str, seed: int):
-    """metaworld's MT10 / MT50 benchmark of `seed` (drawing its goals takes 6 s and 30 s), built
-    once per process."""
+    """metaworld's MT10 / MT50 benchmark of `seed`, built once per process (drawing its goals
+    builds every environment: 21 s and 101 s measured on a loaded 2-core machine)."""
     return getattr(metaworld, _BENCHMARKS[name])(seed=seed)
 
 
@@ -41,7 +41,9 @@ def _env_fns(name: str, seed: int) -> list[Callable[[], gym.Env]]:
 
     MT10/MT50: as metaworld's ``make_mt_envs('MT10' | 'MT50', seed=seed)`` (what
     ``gym.make_vec('Meta-World/MT10', seed=seed)`` runs): the benchmark's goals drawn with
-    ``seed``, every env seeded with ``seed``. Subsets: ``make_mt_envs(task, seed=seed + idx)``.
+    ``seed``, every env seeded with ``seed``. The registered subsets (mt1, mt3):
+    ``make_mt_envs(task, seed=seed + idx)``. A task list: every task with its MT50 goals (the
+    benchmark drawn with ``seed``), seeded with ``seed``.
     """
     if name in _BENCHMARKS:
         benchmark = _benchmark(name, seed)
@@ -57,6 +59,20 @@ def _env_fns(name: str, seed: int) -> list[Callable[[], gym.Env]]:
                 use_one_hot=False,
             )
             for env_id, (env_name, env_cls) in enumerate(classes.items())
+        ]
+    if name not in TASK_SETS:  # a task list: each task with its MT50 goals
+        benchmark, tasks = _benchmark("mt50", seed), get_task_set(name).tasks
+        return [
+            partial(
+                metaworld._init_each_env,
+                env_cls=benchmark.train_classes[task],
+                tasks=[t for t in benchmark.train_tasks if t.env_name == task],
+                seed=seed,
+                env_id=env_id,
+                num_tasks=len(tasks),
+                use_one_hot=False,
+            )
+            for env_id, task in enumerate(tasks)
         ]
     tasks = TASK_SETS[name].tasks
     return [
@@ -87,7 +103,7 @@ def make_metaworld_env(
     """
     check_vector_strategy(vector_strategy)
     key = canonical_name(name)
-    task_set = TASK_SETS[key]
+    task_set = get_task_set(key)
     if task_set.suite != "metaworld":
         raise ValueError(f"task set {name!r} belongs to suite {task_set.suite!r}, not metaworld")
     tasks = slice(None) if tasks is None else tasks

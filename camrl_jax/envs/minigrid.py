@@ -37,7 +37,7 @@ from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 from camrl_jax.envs import snapshot
 from camrl_jax.envs.base import StepResult, TaskEnv, check_vector_strategy
 from camrl_jax.envs.mrcl import MasteringRateTeacher
-from camrl_jax.envs.registry import TASK_SETS, canonical_name
+from camrl_jax.envs.registry import canonical_name, get_task_set
 
 CURRICULA_CHOICES: tuple[str, ...] = ("mrcl", "none")
 
@@ -120,7 +120,7 @@ def make_minigrid_env(
     """
     check_vector_strategy(vector_strategy)
     key = canonical_name(name)
-    task_set = TASK_SETS[key]
+    task_set = get_task_set(key)
     if task_set.suite != "minigrid":
         raise ValueError(f"task set {name!r} belongs to suite {task_set.suite!r}, not minigrid")
     return MiniGridTaskEnv(task_set.tasks, seed=seed, curriculum=curriculum)

@@ -141,16 +141,65 @@ TASK_SETS: MappingProxyType[str, TaskSet] = MappingProxyType(
 """All task sets, keyed by lower-case name (read-only)."""
 
 
+# Suites whose single tasks can be listed in TASKS (`get_task_set`): the tasks a list may name.
+LISTABLE: MappingProxyType[str, tuple[str, ...]] = MappingProxyType(
+    {"metaworld": MT50_TASKS, "minigrid": MINIGRID9_TASKS}
+)
+
+
 def canonical_name(name: str) -> str:
-    """Return the registry key for `name` (case-insensitive), or raise `UnknownTaskSetError`."""
+    """The registry key for `name`: a registered task set (case-insensitive), or a task list
+    (`get_task_set`) as its canonical comma-separated names. Raises `UnknownTaskSetError`."""
     key = name.strip().lower() if isinstance(name, str) else None
-    if key not in TASK_SETS:
-        raise UnknownTaskSetError(
-            f"unknown task set {name!r}; valid choices: {', '.join(TASK_SETS)}"
-        )
-    return key
+    if key in TASK_SETS:
+        return key
+    return ",".join(_listed_tasks(name)[1])
 
 
 def get_task_set(name: str) -> TaskSet:
-    """Look up a task set by name (case-insensitive); raise `UnknownTaskSetError` if unknown."""
-    return TASK_SETS[canonical_name(name)]
+    """A registered task set by name (case-insensitive, e.g. 'mt10'), or a comma-separated list
+    of task names of one suite, in the given order: Meta-World v3 names (any of MT50's, e.g.
+    'reach-v3,push-v3', or one name) or MiniGrid ids of minigrid9. Raises
+    `UnknownTaskSetError` naming the closest valid names."""
+    key = name.strip().lower() if isinstance(name, str) else None
+    if key in TASK_SETS:
+        return TASK_SETS[key]
+    return TaskSet(*_listed_tasks(name))
+
+
+def suite_of_tasks(name) -> str | None:
+    """The suite of task set (or task list) `name`, None if it is not one."""
+    try:
+        return get_task_set(name).suite
+    except UnknownTaskSetError:
+        return None
+
+
+def is_task_list(name: str) -> bool:
+    """Whether `name` is a task list (`get_task_set`) rather than a registered set's name."""
+    return isinstance(name, str) and name.strip().lower() not in TASK_SETS
+
+
+def _listed_tasks(name) -> tuple[str, tuple[str, ...]]:
+    """`(suite, task names)` of a task list, checked; UnknownTaskSetError otherwise."""
+    import difflib
+
+    valid = f"valid task sets: {', '.join(TASK_SETS)}, or a comma-separated list of task names"
+    if not isinstance(name, str) or not name.strip():
+        raise UnknownTaskSetError(f"unknown task set {name!r}; {valid}")
+    by_lower = {t.lower(): (suite, t) for suite, tasks in LISTABLE.items() for t in tasks}
+    found, suites = [], set()
+    for item in (x.strip() for x in name.split(",")):
+        if item.lower() not in by_lower:
+            close = difflib.get_close_matches(item, [t for _, t in by_lower.values()], n=3)
+            close += difflib.get_close_matches(item.lower(), list(TASK_SETS), n=2)
+            hint = f"; closest: {', '.join(close)}" if close else ""
+            raise UnknownTaskSetError(f"unknown task set or task {item!r}{hint} ({valid})")
+        suite, task = by_lower[item.lower()]
+        suites.add(suite)
+        found.append(task)
+    if len(suites) > 1:
+        raise UnknownTaskSetError(f"tasks {name!r} mix the suites {', '.join(sorted(suites))}")
+    if len(set(found)) < len(found):
+        raise UnknownTaskSetError(f"tasks {name!r} name a task twice")
+    return suites.pop(), tuple(found)
