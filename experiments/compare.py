@@ -89,6 +89,44 @@ def place_run(out: Path, column: str, seed: int, cfg):
     raise ConfigError(f"no directory for {column} seed {seed}: {run_dir} is taken as well")
 
 
+def set_aside_if_unresumable(run_dir: Path) -> None:
+    """A run directory with records but no checkpoint cannot be resumed: move it to
+    `<dir>.interrupted-<time>` (nothing is deleted) so the run starts again."""
+    from camrl_jax.train import has_checkpoint
+
+    if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        aside = run_dir.with_name(f"{run_dir.name}.interrupted-{stamp}")
+        run_dir.rename(aside)
+        print(f"{run_dir} was interrupted before its first checkpoint: moved to {aside}")
+
+
+def run_plan(plan: dict) -> int:
+    """Train every run of `plan` (`{(column, seed): (run_dir, cfg, run.py options)}`) that has
+    not finished, one process each (a fresh JAX runtime; env workers fork cleanly): an
+    unfinished run resumes from its checkpoint, one interrupted before its first is set aside
+    and started again. Returns 0, or the exit code of the first run that failed."""
+    for (column, seed), (run_dir, cfg, options) in plan.items():
+        if finished(run_dir, cfg.epochs):
+            print(f"{column} seed {seed}: using the finished run in {run_dir} (same settings)")
+            continue
+        set_aside_if_unresumable(run_dir)
+        cmd = [sys.executable, str(Path(__file__).parent / "run.py"), *options]
+        code = subprocess.run(cmd).returncode
+        if code:
+            print(f"error: run {column} seed {seed} failed (exit code {code})", file=sys.stderr)
+            return code
+    return 0
+
+
+def plan_dirs(plan: dict) -> dict[str, list[Path]]:
+    """`{column: [run directory of each seed]}` of a plan."""
+    dirs = {}
+    for (column, _), (run_dir, _, _) in plan.items():
+        dirs.setdefault(column, []).append(run_dir)
+    return dirs
+
+
 def _names(text: str) -> list[str]:
     """`"a,b,,a"` -> `["a", "b"]`: comma-separated names, blanks and repeats dropped."""
     return list(dict.fromkeys(x.strip() for x in text.split(",") if x.strip()))
@@ -226,19 +264,10 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    # One process per run: each gets a fresh JAX runtime and forks its env workers cleanly.
-    for (column, seed), (run_dir, cfg, options) in plan.items():
-        if finished(run_dir, cfg.epochs):
-            print(f"{column} seed {seed}: using the finished run in {run_dir} (same settings)")
-            continue
-        cmd = [sys.executable, str(Path(__file__).parent / "run.py"), *options]
-        code = subprocess.run(cmd).returncode
-        if code:
-            print(f"error: run {column} seed {seed} failed (exit code {code})", file=sys.stderr)
-            return code
-    dirs = {}
-    for (column, _), (run_dir, _, _) in plan.items():
-        dirs.setdefault(column, []).append(run_dir)
+    code = run_plan(plan)
+    if code:
+        return code
+    dirs = plan_dirs(plan)
     try:
         runs = {column: load_runs(paths) for column, paths in dirs.items()}
     except TableError as e:

@@ -27,15 +27,13 @@ three questions (`findings`); the figures go to `<out>/figures/`.
 
 from __future__ import annotations
 
-import datetime as dt
 import json
-import subprocess
 import sys
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from compare import _figures, finished, place_run
+from compare import _figures, place_run, plan_dirs, run_plan
 from run import _OneLineParser, config_from_args, parse_args
 from tables import TableError, load_runs, score_metric, suite_of, write_tables
 
@@ -104,18 +102,6 @@ def plan(args, out: Path) -> dict:
             run_dir, cfg = place_run(out, arm, seed, cfg)
             runs[arm, seed] = (run_dir, cfg, [*options, "--out", str(run_dir), "--no-figures"])
     return runs
-
-
-def set_aside_if_unresumable(run_dir: Path) -> None:
-    """A run directory with records but no checkpoint cannot be resumed: move it to
-    `<dir>.interrupted-<time>` (nothing is deleted) so the run starts again."""
-    from camrl_jax.train import has_checkpoint
-
-    if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
-        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        aside = run_dir.with_name(f"{run_dir.name}.interrupted-{stamp}")
-        run_dir.rename(aside)
-        print(f"{run_dir} was interrupted before its first checkpoint: moved to {aside}")
 
 
 def verdict(diff, margin: float | None = None) -> str:
@@ -194,20 +180,11 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     began = time.perf_counter()
-    for (arm, seed), (run_dir, cfg, options) in runs.items():
-        if finished(run_dir, cfg.epochs):
-            print(f"{arm} seed {seed}: using the finished run in {run_dir} (same settings)")
-            continue
-        set_aside_if_unresumable(run_dir)
-        cmd = [sys.executable, str(Path(__file__).parent / "run.py"), *options]
-        code = subprocess.run(cmd).returncode
-        if code:
-            print(f"error: run {arm} seed {seed} failed (exit code {code})", file=sys.stderr)
-            return code
+    code = run_plan(runs)
+    if code:
+        return code
     elapsed = time.perf_counter() - began
-    dirs = {}
-    for (arm, _), (run_dir, _, _) in runs.items():
-        dirs.setdefault(arm, []).append(run_dir)
+    dirs = plan_dirs(runs)
     try:
         loaded = {arm: load_runs(paths) for arm, paths in dirs.items()}
     except TableError as e:

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import compare
 import study
 from test_tables import write_run
 
@@ -54,7 +55,7 @@ def test_a_finished_study_is_reused_and_answers_its_questions(tmp_path, monkeypa
 
     out = tmp_path / "study"
     finished_study(out, seeds=3, camrl_success=0.5)
-    monkeypatch.setattr(study.subprocess, "run", no_training)
+    monkeypatch.setattr(compare.subprocess, "run", no_training)
     assert study.main([*ARGV, "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("using the finished run") == 15
     md = (out / "study.md").read_text()
@@ -68,7 +69,7 @@ def test_a_finished_study_is_reused_and_answers_its_questions(tmp_path, monkeypa
 def test_two_seeds_support_no_claim(tmp_path, monkeypatch):
     out = tmp_path / "study"
     finished_study(out, seeds=2, camrl_success=0.0)
-    monkeypatch.setattr(study.subprocess, "run", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(compare.subprocess, "run", lambda *a, **k: pytest.fail("trained"))
     assert study.main([*ARGV, "--seeds", "2", "--out", str(out)]) == 0
     md = (out / "study.md").read_text()
     assert "**2 seed(s) support no claim**" in md and "no claim (too few seeds)" in md
@@ -105,7 +106,7 @@ def test_a_run_interrupted_before_its_first_checkpoint_is_moved_aside_and_rerun(
         write_run(run_dir, [([50.0] * 3, [0.5] * 3)], epochs=2)
         return subprocess.CompletedProcess(cmd, 0)
 
-    monkeypatch.setattr(study.subprocess, "run", record_run)
+    monkeypatch.setattr(compare.subprocess, "run", record_run)
     assert study.main([*argv, "--out", str(out)]) == 0
     (command,) = commands
     assert Path(command[command.index("--out") + 1]) == partial
