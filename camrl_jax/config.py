@@ -151,7 +151,7 @@ class TrainConfig:
     devices: int = 0  # task-axis devices; must divide T; 0 = the most available that divide T
     overlap: bool = True  # act with the previous update's parameters while the next one runs
     out: str = ""  # run directory; "" = runs/<tasks>-<algo>-seed<seed>-<timestamp>
-    ckpt_every: int = 0  # checkpoint every this many epochs (and after the last); 0 = ~10 min
+    ckpt_every: int = 0  # checkpoint every this many epochs (0: ~10 min), the first and the last
     progress: bool = True  # show a progress bar
     sac: SACConfig = field(default_factory=SACConfig)
     camrl: CAMRLConfig = field(default_factory=CAMRLConfig)

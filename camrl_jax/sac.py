@@ -215,11 +215,11 @@ def make_sac(
         if regulariser.decoupled:
             params = jax.tree.map(lambda w, g: w - cfg.lr * g, params, g_penalty)
         g_omega = jax.tree.map(lambda gl, gp: scale * gl + gp, g_policy, g_penalty)
-        policy_norm = jnp.maximum(optax.global_norm(g_policy), jnp.finfo(jnp.float32).tiny)
+        policy_norm = jnp.maximum(optax.tree.norm(g_policy), jnp.finfo(jnp.float32).tiny)
         extra = {
             "regulariser": scale * p_loss + penalty,
-            "omega_grad_ratio": optax.global_norm(g_omega) / policy_norm,
-            "omega_pull_ratio": optax.global_norm(g_penalty) / policy_norm,
+            "omega_grad_ratio": optax.tree.norm(g_omega) / policy_norm,
+            "omega_pull_ratio": optax.tree.norm(g_penalty) / policy_norm,
         }
         return params, opt_state, p_loss, log_prob, extra
 

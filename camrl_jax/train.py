@@ -62,7 +62,8 @@ METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_los
 # Config fields a resumed run may change (the rest must equal the checkpoint's).
 RESUMABLE_FIELDS = ("epochs", "out", "progress", "ckpt_every", "devices")
 DIAGNOSTIC_STATES = 256  # replay states per task that `actor_dead_units` looks at
-CKPT_SECONDS = 600.0  # `ckpt_every=0`: checkpoint after the first epoch this long after the last
+# `ckpt_every=0`: after the first epoch, then after the first epoch this long after the last
+CKPT_SECONDS = 600.0
 # Record fields that differ between identical runs.
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
 # What a multi-process run supports: the parallel-mode trainer on host-stepped suites whose
@@ -565,7 +566,7 @@ class Trainer:
                     if "eval_return" in record:
                         write_results(run_dir, self.task_names, record)
                 self.epoch, self.wall_time = epoch + 1, elapsed
-                due = (
+                due = epoch == 0 or (  # the first epoch is never lost
                     (epoch + 1) % cfg.ckpt_every == 0
                     if cfg.ckpt_every
                     else (time.perf_counter() - last_save >= CKPT_SECONDS)

@@ -36,10 +36,10 @@ class StepCounter(FakeTaskEnv):
         return super().step_task(t, action)
 
 
-@pytest.mark.parametrize("similarity", ["critic_cosine", "embedding"])
-def test_curriculum_epoch_trains_each_task_alone_for_k_steps(similarity):
+def test_curriculum_epoch_trains_each_task_alone_for_k_steps():
+    """(With the embedding similarity; the end-to-end run below uses the critic cosine.)"""
     env = StepCounter()
-    config = camrl_config(always_curriculum=True, similarity=similarity)
+    config = camrl_config(always_curriculum=True, similarity="embedding")
     trainer = CAMRLTrainer(config, env=env)
     trainer.prefill()
     env.task_steps[:] = 0
@@ -135,13 +135,17 @@ def test_mutual_evaluation_leaves_the_training_episodes_bit_identical():
 
 
 def test_single_task_camrl_is_sac_record_for_record(tmp_path):
-    """SPEC section 6, T = 1: every epoch is parallel, so CAMRL trains exactly like SAC."""
+    """SPEC section 6, T = 1: every epoch is parallel, so CAMRL trains exactly like SAC (two
+    real runs, jitted)."""
+    import jax
+
     records = {}
     for algo in ("camrl", "sac"):
         cfg = camrl_config(always_curriculum=True).replace(
             algo=algo, epochs=3, out=str(tmp_path / algo)
         )
-        run_dir = train(cfg, env=FakeTaskEnv(num_tasks=1))
+        with jax.disable_jit(False):
+            run_dir = train(cfg, env=FakeTaskEnv(num_tasks=1))
         lines = (run_dir / "metrics.jsonl").read_text().splitlines()
         records[algo] = [json.loads(x) for x in lines]
     shared = ("train_return", "critic_loss", "actor_loss", "eval_return", "actor_sq_norm")

@@ -74,9 +74,10 @@ def test_registry_contents_and_order() -> None:
 @pytest.mark.parametrize(
     ("bad", "words"),
     [
-        ("mt11", ["'mt11'", "closest: mt1, mt10", "mt10, mt50, minigrid9"]),
+        ("mt11", ["unknown task set 'mt11' (closest: mt1, mt10", "mt10, mt50, minigrid9"]),
         ("", ["unknown task set ''", "a comma-separated list of task names"]),
-        ("reach-v2", ["'reach-v2'", "closest: reach-v3"]),
+        ("reach-v2", ["'reach-v2'", "reach-v3"]),
+        ("reach-v3,pull-v3", ["unknown task 'pull-v3' in 'reach-v3,pull-v3'"]),
         ("reach-v3,MiniGrid-Empty-16x16-v0", ["mix the suites metaworld, minigrid"]),
         ("reach-v3,Reach-V3", ["name a task twice"]),
     ],
@@ -93,7 +94,7 @@ def test_a_task_list_is_a_task_set_in_its_order() -> None:
     ts = get_task_set(" Reach-Wall-v3, coffee-button-v3 ")
     assert ts == ("metaworld", ("reach-wall-v3", "coffee-button-v3"))
     assert get_task_set("push-v3").tasks == ("push-v3",)  # one task
-    grid = "MiniGrid-Empty-16x16-v0,MiniGrid-DoorKey-8x8-v0"
+    grid = "MiniGrid-Empty-16x16-v0,MiniGrid-DoorKey-16x16-v0"
     assert get_task_set(grid.lower()) == ("minigrid", tuple(grid.split(",")))
 
 
@@ -118,7 +119,7 @@ def test_a_task_list_draws_its_goals_from_mt50(monkeypatch) -> None:
             env_id, 2, 3,
         )  # fmt: skip
     with make_env(",".join(tasks), seed=3, vector_strategy="sync") as env:
-        assert env.task_names == tasks
+        assert env.task_names == tasks and env.reset().shape == (2, OBS_DIM)
         _assert_batched(env.step(env.random_actions(np.random.default_rng(0))), 2)
 
 

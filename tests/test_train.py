@@ -114,8 +114,10 @@ def test_default_replay_capacity_stays_under_the_memory_budget():
 
 @pytest.mark.slow
 def test_smoke_on_metaworld_subset(tmp_path):
+    """A real Meta-World run, jitted: its evaluation episode is 500 steps of the policy."""
     cfg = tiny_train_config(tasks="mt1", out=str(tmp_path / "mw"), epochs=1)
-    run_dir = train(cfg)
+    with jax.disable_jit(False):
+        run_dir = train(cfg)
     record = read_metrics(run_dir)[0]
     assert len(record["eval_return"]) == 1 and record["eval_success"][0] in (0.0, 1.0)
     assert np.isfinite(record["eval_return"][0])

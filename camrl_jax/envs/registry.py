@@ -184,17 +184,22 @@ def _listed_tasks(name) -> tuple[str, tuple[str, ...]]:
     """`(suite, task names)` of a task list, checked; UnknownTaskSetError otherwise."""
     import difflib
 
-    valid = f"valid task sets: {', '.join(TASK_SETS)}, or a comma-separated list of task names"
+    valid = (
+        f"valid choices: {', '.join(TASK_SETS)}, or a comma-separated list of task names (MT50's "
+        "Meta-World v3 tasks, or minigrid9's MiniGrid ids)"
+    )
     if not isinstance(name, str) or not name.strip():
         raise UnknownTaskSetError(f"unknown task set {name!r}; {valid}")
     by_lower = {t.lower(): (suite, t) for suite, tasks in LISTABLE.items() for t in tasks}
+    items = [x.strip() for x in name.split(",")]
     found, suites = [], set()
-    for item in (x.strip() for x in name.split(",")):
+    for item in items:
         if item.lower() not in by_lower:
-            close = difflib.get_close_matches(item, [t for _, t in by_lower.values()], n=3)
-            close += difflib.get_close_matches(item.lower(), list(TASK_SETS), n=2)
-            hint = f"; closest: {', '.join(close)}" if close else ""
-            raise UnknownTaskSetError(f"unknown task set or task {item!r}{hint} ({valid})")
+            close = difflib.get_close_matches(item.lower(), list(TASK_SETS), n=2)
+            close += difflib.get_close_matches(item, [t for _, t in by_lower.values()], n=3)
+            hint = f" (closest: {', '.join(close)})" if close else ""
+            what = f"task {item!r} in {name!r}" if len(items) > 1 else f"task set {item!r}"
+            raise UnknownTaskSetError(f"unknown {what}{hint}; {valid}")
         suite, task = by_lower[item.lower()]
         suites.add(suite)
         found.append(task)
