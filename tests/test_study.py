@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,7 +12,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import compare
 import study
-from test_tables import write_run
+from test_tables import fake_training, write_run
 
 from camrl_jax.aggregate import Estimate
 from camrl_jax.logging import to_jsonable
@@ -93,20 +92,14 @@ def test_verdicts(low, high, margin, words):
 def test_a_run_interrupted_before_its_first_checkpoint_is_moved_aside_and_rerun(
     tmp_path, monkeypatch
 ):
-    out, commands = tmp_path / "study", []
+    out = tmp_path / "study"
     argv = [*ARGV, "--seeds", "1"]
     finished_study(out, seeds=1, camrl_success=0.5)
     partial = out / "camrl" / "seed0"  # killed after its first epoch, before any checkpoint
     (partial / "checkpoints").rmdir()
     (partial / "metrics.jsonl").write_text(json.dumps({"epoch": 0}) + "\n")
 
-    def record_run(cmd, **kwargs):
-        commands.append(cmd)
-        run_dir = Path(cmd[cmd.index("--out") + 1])
-        write_run(run_dir, [([50.0] * 3, [0.5] * 3)], epochs=2)
-        return subprocess.CompletedProcess(cmd, 0)
-
-    monkeypatch.setattr(compare.subprocess, "run", record_run)
+    commands = fake_training(monkeypatch, ([50.0] * 3, [0.5] * 3), epochs=2)
     assert study.main([*argv, "--out", str(out)]) == 0
     (command,) = commands
     assert Path(command[command.index("--out") + 1]) == partial

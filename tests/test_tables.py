@@ -266,6 +266,20 @@ def write_planned(out: Path, argv: list[str], data: dict) -> dict:
     return plan
 
 
+def fake_training(monkeypatch, final, epochs: int = 2, tasks: str = "mt3") -> list:
+    """compare's `subprocess.run` replaced: each run.py command writes a finished run of
+    `epochs` epochs with the final evaluation `final` into its `--out`. Returns the commands."""
+    commands = []
+
+    def record_run(cmd, **kwargs):
+        commands.append(cmd)
+        write_run(Path(cmd[cmd.index("--out") + 1]), [final], tasks=tasks, epochs=epochs)
+        return subprocess.CompletedProcess(cmd, 0)
+
+    monkeypatch.setattr(compare.subprocess, "run", record_run)
+    return commands
+
+
 COMPARE_ARGV = ["--tasks", "mt3", "--algos", "sac,camrl", "--presets", "c0,default", "--seeds", "2"]
 
 
@@ -299,19 +313,12 @@ def test_compare_reuses_runs_of_the_same_settings(tmp_path, monkeypatch, capsys)
 
 
 def test_compare_trains_afresh_when_a_stored_run_has_other_settings(tmp_path, monkeypatch, capsys):
-    out, commands = tmp_path / "cmp", []
+    out = tmp_path / "cmp"
     final = ([1.0] * 3, [0.0] * 3)
     argv = ["--tasks", "mt3", "--algos", "sac", "--bootstrap-reps", "50", "--no-figures"]
     write_planned(out, [*argv, "--epochs", "2"], {"sac": [final]})
     before = (out / "sac" / "seed0" / "metrics.jsonl").read_bytes()
-
-    def record_run(cmd, **kwargs):
-        commands.append(cmd)
-        run_dir = Path(cmd[cmd.index("--out") + 1])
-        write_run(run_dir, [([5.0] * 3, [1.0] * 3)], epochs=3)
-        return subprocess.CompletedProcess(cmd, 0)
-
-    monkeypatch.setattr(compare.subprocess, "run", record_run)
+    commands = fake_training(monkeypatch, ([5.0] * 3, [1.0] * 3), epochs=3)
     assert compare.main([*argv, "--epochs", "3", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert f"{out / 'sac' / 'seed0'} holds a run with other settings (epochs: 2 there, 3 here)" in (
@@ -346,15 +353,7 @@ def test_compare_bad_input_is_one_line_with_exit_code_2(argv, expected, tmp_path
 
 
 def test_compare_distral_grid_runs_the_papers_nine_settings(tmp_path, monkeypatch, capsys):
-    commands = []
-
-    def record_run(cmd, **kwargs):
-        commands.append(cmd)
-        out = Path(cmd[cmd.index("--out") + 1])
-        write_run(out, [([1.0] * 9, [0.0] * 9)], tasks="minigrid9")
-        return subprocess.CompletedProcess(cmd, 0)
-
-    monkeypatch.setattr(compare.subprocess, "run", record_run)
+    commands = fake_training(monkeypatch, ([1.0] * 9, [0.0] * 9), tasks="minigrid9")
     argv = ["--tasks", "minigrid9", "--algos", "ac", "--distral-grid", "--curriculum", "mrcl"]
     argv += [*FEW_REPS, "--no-figures"]
     assert compare.main([*argv, "--epochs", "2", "--out", str(tmp_path / "c")]) == 0
