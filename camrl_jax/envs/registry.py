@@ -175,11 +175,6 @@ def suite_of_tasks(name) -> str | None:
         return None
 
 
-def is_task_list(name: str) -> bool:
-    """Whether `name` is a task list (`get_task_set`) rather than a registered set's name."""
-    return isinstance(name, str) and name.strip().lower() not in TASK_SETS
-
-
 def _listed_tasks(name) -> tuple[str, tuple[str, ...]]:
     """`(suite, task names)` of a task list, checked; UnknownTaskSetError otherwise."""
     import difflib
