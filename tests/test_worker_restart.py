@@ -93,9 +93,15 @@ def _make(
 ACTIONS = np.zeros((3, 2), np.float32)
 
 
-def _seed_obs(t: int, restart: int) -> int:
+def documented_restart_seed(seed: int, task: int, restart: int) -> int:
+    """The module docstring's formula, written out: the first 32-bit word of
+    `SeedSequence((seed mod 2**64, task, restart))` (not `restart_seed`, the code under test)."""
+    return int(np.random.SeedSequence((seed % 2**64, task, restart)).generate_state(1)[0])
+
+
+def _seed_obs(t: int, restart: int, first_task_index: int = 0) -> int:
     """The seed entry of task ``t``'s observations after its ``restart``-th restart."""
-    return restart_seed(SEED, t, restart) % 2**20
+    return documented_restart_seed(SEED, first_task_index + t, restart) % 2**20
 
 
 def _assert_task_equal(res: StepResult, want: StepResult, t: int) -> None:
@@ -286,6 +292,8 @@ def test_step_task_and_resets_restart_killed_workers() -> None:
 
 
 def test_restart_seed_is_deterministic() -> None:
+    assert restart_seed(SEED, 4, 2) == documented_restart_seed(SEED, 4, 2)
+    assert restart_seed(-1, 0, 1) == documented_restart_seed(2**64 - 1, 0, 1)  # seed mod 2**64
     seeds = {restart_seed(SEED, t, k) for t in range(3) for k in (1, 2)}
     assert len(seeds) == 6 and all(0 <= s < 2**32 for s in seeds)
     assert restart_seed(SEED, 1, 2) == restart_seed(SEED, 1, 2) != restart_seed(SEED + 1, 1, 2)
@@ -323,3 +331,17 @@ def test_training_run_survives_a_killed_worker(tmp_path) -> None:
     assert len(events) == 1 and events[0].startswith("epoch 0: restarted the env worker of task")
     assert "'c1'" in events[0] and "SIGKILL" in events[0]
     assert not any(p.is_alive() for p in env.vector_env.processes)  # `train` closed the env
+
+
+def test_a_blocks_restart_seed_uses_the_whole_sets_task_index() -> None:
+    """A process's block of tasks (first_task_index 5): its task 2 restarts with the seed of
+    task 7 of the whole set, by the documented formula."""
+    env = _make("sync", False, crash_on_step={2: 2})
+    env.first_task_index = 5
+    env.reset()
+    env.step(ACTIONS)
+    res = env.step(ACTIONS)  # task 2's 2nd step raises
+    assert res.truncated.tolist() == [False, False, True]
+    np.testing.assert_array_equal(res.obs[2], [0, 2, _seed_obs(2, 1, first_task_index=5)])
+    assert _seed_obs(2, 1, first_task_index=5) != _seed_obs(2, 1)
+    env.close()
