@@ -30,10 +30,13 @@ def agents(num_tasks=3):
     return sac, sac.init_stacked(jax.random.key(0), num_tasks)
 
 
-def test_cosine_similarity_against_a_loop():
+@pytest.mark.parametrize(
+    ("name", "field"), [("critic_cosine", "critic"), ("actor_cosine", "actor")]
+)
+def test_cosine_similarity_against_a_loop(name, field):
     _, state = agents()
-    weights = np.asarray(flatten_tasks(state.critic_params))
-    sim = np.asarray(similarity("critic_cosine", state))
+    weights = np.asarray(flatten_tasks(getattr(state, f"{field}_params")), np.float64)
+    sim = np.asarray(similarity(name, state))
     for i in range(3):
         for j in range(3):
             expected = (
@@ -41,7 +44,6 @@ def test_cosine_similarity_against_a_loop():
             )
             np.testing.assert_allclose(sim[i, j], expected, rtol=1e-5)
     np.testing.assert_allclose(cosine_similarity(jnp.ones((2, 3))), 1.0, rtol=1e-6)
-    assert similarity("actor_cosine", state).shape == (3, 3)
 
 
 def test_embedding_similarity_is_negative_rms_distance_of_first_layer():
