@@ -97,15 +97,25 @@ def test_vmapped_discrete_update_equals_loop_over_tasks():
     assert all(np.isfinite(v).all() for v in jax.tree.leaves(metrics))
 
 
-def test_discrete_replay_and_multitask_step_change_parameters():
+def test_discrete_multitask_step_equals_a_loop_of_sample_then_update():
+    """The T-task step on discrete replay (int32 actions, per-task masks) is, task by task,
+    `sample_one` then the single-task `update` with the same keys (one round: the scan over
+    rounds is checked on the continuous case)."""
     sac = make_sac(CFG, OBS, ACT, discrete=True)
     state = sac.init_stacked(jax.random.key(0), T, MASKS)
     replay = rb.init_replay(T, 16, OBS, ACT, discrete=True)
     assert replay.data.action.dtype == jnp.int32 and replay.data.action.shape == (T, 16)
     replay = rb.insert(replay, discrete_batch(jax.random.key(1)))
-    before = jax.device_get(state.actor_params)
-    state, metrics = make_multitask_step(sac, B, 2)(state, replay, jax.random.key(3))
-    leaves = zip(jax.tree.leaves(before), jax.tree.leaves(state.actor_params))
+    keys, before = jax.random.split(jax.random.key(3), (1, T))[0], jax.device_get(state)
+    expected = []
+    for t in range(T):
+        k_sample, k_update = jax.random.split(keys[t])
+        batch = rb.sample_one(task(replay.data, t), replay.size[t], k_sample, B)
+        expected.append(sac.update(task(state, t), batch, k_update)[0])
+    expected = jax.tree.map(lambda *xs: jnp.stack(xs), *expected)
+    result, metrics = make_multitask_step(sac, B, 1)(state, replay, jax.random.key(3))
+    chex.assert_trees_all_close(result, expected, rtol=1e-5, atol=1e-6)
+    leaves = zip(jax.tree.leaves(before.actor_params), jax.tree.leaves(result.actor_params))
     assert any(not np.allclose(a, b) for a, b in leaves)
     assert all(np.isfinite(v).all() for v in jax.tree.leaves(metrics))
     assert rb.bytes_per_transition(OBS, ACT, discrete=True) == 4 * (2 * OBS + 1 + 2)
