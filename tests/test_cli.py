@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -136,9 +137,15 @@ def test_resume_finds_the_newest_matching_run(tmp_path, monkeypatch):
 
 
 def make_dry_run(*variables: str) -> subprocess.CompletedProcess:
-    """`make -n experiment <variables>`: what make would run, nothing run."""
+    """`make -n experiment <variables>`: what make would run, nothing run (as from a shell: not
+    as a sub-make of `make test`)."""
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
     return subprocess.run(
-        ["make", "-n", "experiment", *variables], cwd=ROOT, capture_output=True, text=True
+        ["make", "--no-print-directory", "-n", "experiment", *variables],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
     )
 
 
