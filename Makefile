@@ -4,14 +4,16 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-# make experiment options (empty = the default of camrl_jax.config.TrainConfig)
-TASKS ?= mt10
-ALGO ?= camrl
+# make experiment options (empty = the default of camrl_jax.config.TrainConfig; each maps to
+# one flag of experiments/run.py, whose --help lists every flag with its default)
+TASKS ?=
+ALGO ?=
 EPOCHS ?=
 SEED ?=
 OUT ?=
 ENVS ?=
 PRESET ?=
+NET ?=
 PRIOR ?=
 KAPPA ?=
 RADIUS ?=
@@ -25,20 +27,20 @@ EVAL_EPISODES ?=
 FINAL_EVAL_EPISODES ?=
 # make compare options
 ALGOS ?= camrl,sac
-SEEDS ?= 1
+SEEDS ?=
 PRESETS ?=
 DISTRAL_GRID ?=
 BASELINE ?=
 # make figures: one or more run directories (seeds of one configuration)
 RUN ?=
-# any further run.py flags, e.g. ARGS="--batch-size 256 --prefill 1000"
+# any further flags, e.g. ARGS="--sac.batch-size 256 --camrl.mu1 0.1" (run.py --help)
 ARGS ?=
 
 # Every variable a user may set on make's command line; any other is refused (a typo such as
 # EPOCH=3 would otherwise run the defaults). `make help` lists them.
-USER_VARS := TASKS ALGO EPOCHS SEED SEEDS OUT ENVS PRESET PRIOR KAPPA RADIUS OMEGA_THROUGH_ADAM \
-	CURRICULUM CKPT_EVERY RESUME DEVICES OVERLAP EVAL_EPISODES FINAL_EVAL_EPISODES ALGOS PRESETS \
-	DISTRAL_GRID BASELINE RUN ARGS TEST_WORKERS PYTHON
+USER_VARS := TASKS ALGO EPOCHS SEED SEEDS OUT ENVS PRESET NET PRIOR KAPPA RADIUS \
+	OMEGA_THROUGH_ADAM CURRICULUM CKPT_EVERY RESUME DEVICES OVERLAP EVAL_EPISODES \
+	FINAL_EVAL_EPISODES ALGOS PRESETS DISTRAL_GRID BASELINE RUN ARGS TEST_WORKERS PYTHON
 BOOLEAN_VARS := OMEGA_THROUGH_ADAM RESUME OVERLAP DISTRAL_GRID
 # (MAKEOVERRIDES splits a value with spaces into more words: only NAME=... words count)
 given_vars := $(filter-out -%,$(foreach v,$(MAKEOVERRIDES),\
@@ -51,18 +53,25 @@ $(foreach v,$(BOOLEAN_VARS),$(if $(filter-out 1 0 true false yes no,$($(v))),\
 	$(error invalid $(v)=$($(v)); it takes 1, 0, true, false, yes or no)))
 is_true = $(filter 1 true yes,$(1))
 is_false = $(filter 0 false no,$(1))
+# `--flag value` if variable $(1) is set (flags not given keep the config's default, or the
+# stored one of the run that OUT resumes)
+flag = $(if $($(1)),$(2) $($(1)))
+bool_flag = $(if $(call is_true,$($(1))),$(2),$(if $(call is_false,$($(1))),$(3)))
 
-COMMON_ARGS = --tasks $(TASKS) $(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(OUT),--out $(OUT)) \
-	$(if $(ENVS),--envs $(ENVS)) $(if $(PRESET),--preset $(PRESET)) $(if $(PRIOR),--prior $(PRIOR)) \
-	$(if $(CURRICULUM),--curriculum $(CURRICULUM)) \
-	$(if $(KAPPA),--kappa $(KAPPA)) $(if $(RADIUS),--radius $(RADIUS)) \
-	$(if $(call is_true,$(OMEGA_THROUGH_ADAM)),--omega-through-adam) \
-	$(if $(EVAL_EPISODES),--eval-episodes $(EVAL_EPISODES)) \
-	$(if $(FINAL_EVAL_EPISODES),--final-eval-episodes $(FINAL_EVAL_EPISODES))
-EXPERIMENT_ARGS = $(COMMON_ARGS) --algo $(ALGO) $(if $(SEED),--seed $(SEED)) \
-	$(if $(filter-out 1,$(SEEDS)),--seeds $(SEEDS)) $(if $(CKPT_EVERY),--ckpt-every $(CKPT_EVERY)) \
-	$(if $(call is_true,$(RESUME)),--resume) $(if $(DEVICES),--devices $(DEVICES)) \
-	$(if $(call is_false,$(OVERLAP)),--no-overlap) $(ARGS)
+RUN_SETTINGS = $(call flag,TASKS,--tasks) $(call flag,EPOCHS,--epochs) $(call flag,OUT,--out) \
+	$(call flag,ENVS,--envs) $(call flag,NET,--net) $(call flag,PRIOR,--camrl.prior) \
+	$(call flag,CURRICULUM,--curriculum) $(call flag,KAPPA,--camrl.kappa) \
+	$(call flag,RADIUS,--camrl.radius) \
+	$(call bool_flag,OMEGA_THROUGH_ADAM,--camrl.omega-through-adam,--camrl.no-omega-through-adam) \
+	$(call flag,EVAL_EPISODES,--eval-episodes) \
+	$(call flag,FINAL_EVAL_EPISODES,--final-eval-episodes) $(call flag,SEED,--seed) \
+	$(call flag,CKPT_EVERY,--ckpt-every) $(call flag,DEVICES,--devices) \
+	$(call bool_flag,OVERLAP,--overlap,--no-overlap)
+EXPERIMENT_ARGS = $(RUN_SETTINGS) $(call flag,ALGO,--algo) $(call flag,PRESET,--preset) \
+	$(call flag,SEEDS,--seeds) $(call bool_flag,RESUME,--resume) $(ARGS)
+COMPARE_ARGS = $(RUN_SETTINGS) --algos $(ALGOS) $(call flag,PRESET,--preset) \
+	$(call flag,SEEDS,--seeds) $(call flag,PRESETS,--presets) \
+	$(call bool_flag,DISTRAL_GRID,--distral-grid) $(call flag,BASELINE,--baseline) $(ARGS)
 
 .PHONY: help setup test experiment compare study figures bench lint format clean
 
@@ -75,13 +84,18 @@ help:
 	@echo "make bench        update and end-to-end throughput benchmarks"
 	@echo "make lint|format  ruff; make setup: the .venv; make clean: remove it"
 	@echo ""
-	@echo "variables (empty = the default of camrl_jax.config; booleans take 1/0, true/false, yes/no):"
-	@echo "  TASKS=$(TASKS)  ALGO=$(ALGO)  EPOCHS=(150)  SEED=(0)  SEEDS=$(SEEDS)  OUT=(runs/...)"
-	@echo "  ENVS=(async)  PRESET=(default)  PRIOR=()  KAPPA=(preset)  RADIUS=(preset)"
+	@echo "variables (empty = the default of camrl_jax.config, or of the run OUT resumes;"
+	@echo "booleans take 1/0, true/false, yes/no):"
+	@echo "  TASKS=(mt10; or a,b,c task names)  ALGO=(camrl)  EPOCHS=(150)  SEED=(0)  SEEDS=(1)"
+	@echo "  OUT=(runs/...; a run directory alone resumes it)  ENVS=(async)  PRESET=(default)"
+	@echo "  NET=(paper; or metaworld)  PRIOR=()  KAPPA=(preset)  RADIUS=(preset)"
 	@echo "  OMEGA_THROUGH_ADAM=(0)  CURRICULUM=(suite default)  CKPT_EVERY=(about 10 min)"
-	@echo "  RESUME=(0)  DEVICES=(all that divide T)  OVERLAP=(1)  EVAL_EPISODES=(10)"
-	@echo "  FINAL_EVAL_EPISODES=(50)  ALGOS=$(ALGOS)  PRESETS=()  DISTRAL_GRID=(0)  BASELINE=()"
-	@echo "  RUN=()  TEST_WORKERS=$(TEST_WORKERS)  ARGS=(more run.py flags: .venv/bin/python experiments/run.py --help)"
+	@echo "  RESUME=(0: 1 takes the newest resumable run)  DEVICES=(all that divide T)  OVERLAP=(1)"
+	@echo "  EVAL_EPISODES=(10)  FINAL_EVAL_EPISODES=(50)  ALGOS=$(ALGOS)  PRESETS=()"
+	@echo "  DISTRAL_GRID=(0)  BASELINE=()  RUN=()  TEST_WORKERS=$(TEST_WORKERS)"
+	@echo "  ARGS=(any further flags: .venv/bin/python experiments/run.py --help)"
+	@echo "exit status: the run's own (2 bad input, 1 NaN stop, 130/143 interrupted) with"
+	@echo "  .venv/bin/python experiments/run.py; make reports any failure as 2 (GNU make's rule)"
 
 setup: $(STAMP)
 
@@ -106,21 +120,18 @@ test: setup
 	JAX_DISABLE_JIT=1 $(PYTEST) tests
 
 experiment: setup
-	$(PY) experiments/run.py $(EXPERIMENT_ARGS)
+	$(PY) experiments/run.py $(strip $(EXPERIMENT_ARGS))
 
 compare: setup
-	$(PY) experiments/compare.py $(COMMON_ARGS) --algos $(ALGOS) --seeds $(SEEDS) \
-		$(if $(PRESETS),--presets $(PRESETS)) $(if $(call is_true,$(DISTRAL_GRID)),--distral-grid) \
-		$(if $(BASELINE),--baseline $(BASELINE))
+	$(PY) experiments/compare.py $(strip $(COMPARE_ARGS))
 
-# make study: its own defaults (TASKS=mt3 EPOCHS=30 SEEDS=5) unless given on the command line
-given = $(filter command line environment,$(origin $(1)))
+# make study: its own defaults (TASKS=mt3 EPOCHS=30 SEEDS=5, experiments/study.py) unless given
+STUDY_ARGS = $(call flag,TASKS,--tasks) $(call flag,EPOCHS,--epochs) $(call flag,SEEDS,--seeds) \
+	$(call flag,SEED,--seed) $(call flag,OUT,--out) $(call flag,ENVS,--envs) \
+	$(call flag,EVAL_EPISODES,--eval-episodes) \
+	$(call flag,FINAL_EVAL_EPISODES,--final-eval-episodes) $(ARGS)
 study: setup
-	$(PY) experiments/study.py $(if $(call given,TASKS),--tasks $(TASKS)) \
-		$(if $(EPOCHS),--epochs $(EPOCHS)) $(if $(call given,SEEDS),--seeds $(SEEDS)) \
-		$(if $(OUT),--out $(OUT)) $(if $(ENVS),--envs $(ENVS)) \
-		$(if $(EVAL_EPISODES),--eval-episodes $(EVAL_EPISODES)) \
-		$(if $(FINAL_EVAL_EPISODES),--final-eval-episodes $(FINAL_EVAL_EPISODES))
+	$(PY) experiments/study.py $(strip $(STUDY_ARGS))
 
 figures: setup
 	$(PY) experiments/figures.py $(RUN)
@@ -128,7 +139,7 @@ figures: setup
 bench: setup
 	$(PY) experiments/bench.py update --tasks 10 --batch 128 --algo all
 	$(PY) experiments/bench.py update --tasks 50 --batch 128
-	$(PY) experiments/bench.py train --tasks $(TASKS)
+	$(PY) experiments/bench.py train --tasks $(or $(TASKS),mt10)
 
 lint: setup
 	$(VENV)/bin/ruff check camrl_jax experiments tests

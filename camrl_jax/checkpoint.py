@@ -275,14 +275,18 @@ def _decode(value):
 
 # --- compatibility ----------------------------------------------------------------------------
 def check_compatible(
-    saved_config: Mapping | Any, config: Mapping | Any, ignore: Iterable[str] = DEFAULT_IGNORE
+    saved_config: Mapping | Any,
+    config: Mapping | Any,
+    ignore: Iterable[str] = DEFAULT_IGNORE,
+    defaults: Mapping | Any | None = None,
 ) -> None:
     """Raise `CheckpointMismatchError` naming every field (dotted: `sac.batch_size`) whose value
     differs between the checkpoint's config and this run's, except `ignore`d fields (a name
-    ignores its sub-fields too); `camrl_jax.config.config_differences` compares them."""
+    ignores its sub-fields too); `camrl_jax.config.config_differences` compares them (a field
+    the checkpoint lacks takes its value in `defaults`)."""
     differ = [
         f"{name}: saved {saved!r}, now {now!r}"
-        for name, saved, now in config_differences(saved_config, config, ignore)
+        for name, saved, now in config_differences(saved_config, config, ignore, defaults)
     ]
     if differ:
         raise CheckpointMismatchError(

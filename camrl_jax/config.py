@@ -31,7 +31,7 @@ class ConfigError(ValueError):
 class SACConfig:
     """Soft actor-critic of one task (SPEC section 1); identical for every task."""
 
-    hidden: tuple[int, ...] = (128, 64, 32, 16)  # paper appendix architecture
+    hidden: tuple[int, ...] = (128, 64, 32, 16)  # hidden layer sizes (NET=paper: the appendix's)
     lr: float = 3e-4  # Adam, for actor, critic and temperature
     gamma: float = 0.99  # discount
     tau: float = 0.005  # Polyak rate of the target critics
@@ -41,6 +41,8 @@ class SACConfig:
     log_std_min: float = -20.0
     log_std_max: float = 2.0
     independent_init: bool = False  # default: all tasks start from the same parameters
+    max_grad_norm: float = 0.0  # global-norm clipping of each network's gradient (0 = off)
+    adam_eps: float = 1e-8  # Adam's epsilon
 
 
 @dataclass(frozen=True)
@@ -118,6 +120,11 @@ PRESETS: dict[str, dict] = {
 }
 
 
+# Network presets (`NET=`): `SACConfig.hidden` of every actor and critic. paper: the paper's
+# appendix; metaworld: the size Meta-World+ gives its shared-network baselines.
+NETS: dict[str, tuple[int, ...]] = {"paper": (128, 64, 32, 16), "metaworld": (400, 400, 400)}
+
+
 # PRESET=paper: the paper's protocol on top of its hyper-parameters (experiments/run.py).
 PAPER_PROTOCOL = {"epochs": 10_000, "seeds": 5}
 
@@ -133,8 +140,8 @@ def preset(name: str, **changes) -> CAMRLConfig:
 class TrainConfig:
     """One training run: suite, algorithm, budget, evaluation and output."""
 
-    tasks: str = "mt10"  # task set name (camrl_jax.envs.TASK_SETS) or a list of task names
-    algo: str = "camrl"  # one of ALGOS
+    tasks: str = "mt10"  # mt10 mt50 mt3 mt1 minigrid9 cheetah-vel ant-dir atari10, or a,b,c names
+    algo: str = "camrl"  # camrl sac ac mtsac mhsac pcgrad distral softmodule yolor
     epochs: int = 150  # each epoch = `steps_per_epoch` env steps per task
     steps_per_epoch: int = 500  # K; one Meta-World episode
     prefill: int = 5000  # random-action steps per task before the first epoch
@@ -145,8 +152,8 @@ class TrainConfig:
     eval_episodes: int = 10  # deterministic evaluation episodes per task (SPEC section 12)
     final_eval_episodes: int = 50  # the same, in the evaluation after the last epoch
     seed: int = 0
-    envs: str = "async"  # one of ENV_STRATEGIES: subprocess or in-process vector env
-    curriculum: str = ""  # one of CURRICULA: MiniGrid's mastering-rate teacher (mrcl) or none
+    envs: str = "async"  # async (a worker process per task) or sync (in-process)
+    curriculum: str = ""  # MiniGrid: mrcl (mastering-rate teacher) or none; '' = suite's
     on_device: bool = True  # Brax: run each epoch on device (False: step it from Python)
     devices: int = 0  # task-axis devices; must divide T; 0 = the most available that divide T
     overlap: bool = True  # act with the previous update's parameters while the next one runs
@@ -208,9 +215,19 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
         raise ConfigError(
             f"invalid devices={cfg.devices!r}; it must be 0 (all) or a positive integer"
         )
+    num_tasks = len(get_task_set(cfg.tasks).tasks) if suite else 0
+    if cfg.devices and num_tasks and num_tasks % cfg.devices:
+        divisors = [str(k) for k in range(1, num_tasks + 1) if num_tasks % k == 0]
+        raise ConfigError(
+            f"devices={cfg.devices} does not divide the {num_tasks} tasks of {cfg.tasks!r} (a "
+            f"task lives on one device); valid choices: {', '.join(divisors)} (or 0 = the "
+            "largest available)"
+        )
     s = cfg.sac
     for name in ("lr", "tau", "batch_size", "target_entropy_scale"):
         _positive(f"sac.{name}", getattr(s, name))
+    _positive("sac.max_grad_norm", s.max_grad_norm, allow_zero=True)
+    _positive("sac.adam_eps", s.adam_eps)
     if not 0.0 <= s.gamma < 1.0:
         raise ConfigError(f"invalid sac.gamma={s.gamma!r}; it must lie in [0, 1)")
     if not 0.0 < s.tau <= 1.0:
@@ -327,12 +344,20 @@ def config_fields(config: Mapping | Any) -> dict[str, Any]:
 
 
 def config_differences(
-    first: Mapping | Any, second: Mapping | Any, ignore: Iterable[str] = ()
+    first: Mapping | Any,
+    second: Mapping | Any,
+    ignore: Iterable[str] = (),
+    defaults: Mapping | Any | None = None,
 ) -> list[tuple[str, Any, Any]]:
     """`(field, first's value, second's value)` of every dotted field whose values differ
-    (`config_fields`), sorted by name; a field absent from one side has `ABSENT` there. A name
-    in `ignore` ignores its sub-fields too. 1 and 1.0 count as equal, True and 1 do not."""
+    (`config_fields`), sorted by name; a field absent from one side has `ABSENT` there, or its
+    value in `defaults` if given (a run written before a field existed ran with its default:
+    fields are only added with today's behaviour as their default). A name in `ignore` ignores
+    its sub-fields too. 1 and 1.0 count as equal, True and 1 do not."""
     a, b, ignore = config_fields(first), config_fields(second), tuple(ignore)
+    if defaults is not None:
+        base = config_fields(defaults)
+        a, b = {**base, **a}, {**base, **b}
 
     def same(x, y):
         number = lambda v: isinstance(v, int | float) and not isinstance(v, bool)

@@ -22,6 +22,7 @@ import numpy as np
 from camrl_jax import replay as rb
 from camrl_jax.camrl.curriculum import make_task_update
 from camrl_jax.camrl.trainer import CAMRLTrainer
+from camrl_jax.evaluate import check_finite
 from camrl_jax.sharding import shard_tasks
 from camrl_jax.train import Trainer
 
@@ -152,22 +153,41 @@ class OnDeviceLoop:
     def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
         """`episodes` deterministic-policy episodes of every task, on device, from their own
         reset: the one the host loop's evaluation makes (the env's next reset key, which is not
-        consumed). The training episodes' env state and the reset key stay as they were."""
+        consumed). The training episodes' env state and the reset key stay as they were. A NaN
+        or inf action, reward or observation in the steps the host loop would take (or a
+        non-finite mean return) raises `NonFiniteError` naming the task, as `evaluate` does."""
         if not hasattr(self, "_device_evaluate"):
             self._device_evaluate = jax.jit(self._evaluate_impl, static_argnums=2)
         start = shard_tasks(self.env.peek_reset(), self.mesh)
-        return jax.device_get(self._device_evaluate(self.state, start, episodes))
+        mean_return, success, bad = jax.device_get(
+            self._device_evaluate(self.state, start, episodes)
+        )
+        flags = {name: np.where(b, np.nan, 0.0) for name, b in bad.items()}
+        check_finite(
+            {**flags, "return": mean_return},
+            self.task_names,
+            f"evaluation (on device; {episodes} episodes counted)",
+        )
+        return mean_return, success
 
     def _evaluate_impl(self, state, env_state, episodes: int):
         """Scan `episodes * max_episode_steps` steps (enough for `episodes` episodes of every
-        task) and average the first `episodes` finished ones: `(return [T], success [T])`."""
+        task) and average the first `episodes` finished ones: `(return [T], success [T], bad)`,
+        `bad` `{"action", "reward", "observation": [T] bool}`: that quantity was NaN or inf at
+        a step the host loop takes (while some task has fewer than `episodes` episodes)."""
         num_tasks = self.env.num_tasks
         act = self.agent.act_deterministic
 
         def body(carry, _):
-            env_state, running, succeeded, done_count, total, total_success = carry
+            env_state, running, succeeded, done_count, total, total_success, bad = carry
             action = act(state, env_state.obs)
             env_state, out = self.device_env.step(env_state, action)
+            active = (done_count < episodes).any()
+            bad = {
+                "action": bad["action"] | (active & ~_finite_rows(action)),
+                "reward": bad["reward"] | (active & ~jnp.isfinite(out.reward)),
+                "observation": bad["observation"] | (active & ~_finite_rows(out.next_obs)),
+            }
             running = running + out.reward
             succeeded = succeeded | (out.success > 0)
             done = out.terminated | out.truncated
@@ -176,12 +196,14 @@ class OnDeviceLoop:
             total_success = total_success + jnp.where(counted, succeeded, 0.0)
             done_count = done_count + done
             running, succeeded = jnp.where(done, 0.0, running), succeeded & ~done
-            return (env_state, running, succeeded, done_count, total, total_success), None
+            carry = (env_state, running, succeeded, done_count, total, total_success, bad)
+            return carry, None
 
         zeros = jnp.zeros(num_tasks)
-        init = (env_state, zeros, zeros > 0, jnp.zeros(num_tasks, jnp.int32), zeros, zeros)
+        bad = {k: zeros > 0 for k in ("action", "reward", "observation")}
+        init = (env_state, zeros, zeros > 0, jnp.zeros(num_tasks, jnp.int32), zeros, zeros, bad)
         carry, _ = jax.lax.scan(body, init, None, length=episodes * self.env.max_episode_steps)
-        return carry[4] / episodes, carry[5] / episodes
+        return carry[4] / episodes, carry[5] / episodes, carry[6]
 
     def load_checkpoint(self, arrays: dict, host: dict) -> None:
         super().load_checkpoint(arrays, host)
@@ -189,6 +211,11 @@ class OnDeviceLoop:
 
     def describe(self) -> dict:
         return {**super().describe(), "loop": "on-device"}
+
+
+def _finite_rows(x):
+    """`[T]`: whether every entry of row `t` of `x` `[T, ...]` is finite."""
+    return jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1)
 
 
 def _step_record(out, action) -> dict:

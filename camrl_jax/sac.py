@@ -80,6 +80,19 @@ class SAC(NamedTuple):
     first_hidden: Callable
 
 
+def make_optimiser(
+    cfg: SACConfig, lr: float | None = None, before: tuple = ()
+) -> optax.GradientTransformation:
+    """Adam at `lr` (default `cfg.lr`) with epsilon `cfg.adam_eps`, after the transforms
+    `before` (PCGrad's projection) and global-norm clipping at `cfg.max_grad_norm` (0: none).
+    One optimiser step per network; with the defaults it is plain `optax.adam(cfg.lr)`."""
+    steps = [*before]
+    if cfg.max_grad_norm:
+        steps.append(optax.clip_by_global_norm(cfg.max_grad_norm))
+    adam = optax.adam(cfg.lr if lr is None else lr, eps=cfg.adam_eps)
+    return optax.chain(*steps, adam) if steps else adam
+
+
 def make_sac(
     cfg: SACConfig,
     obs_dim: int,
@@ -105,7 +118,7 @@ def make_sac(
         image_shape=image_shape,
         prestrided=prestrided,
     )
-    optimiser = optax.adam(cfg.lr)
+    optimiser = make_optimiser(cfg)
     obs_dtype = jnp.float32 if image_shape is None else jnp.uint8
 
     def target_entropy(action_mask):

@@ -23,10 +23,8 @@ process 0 writes the run directory.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import datetime as dt
-import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -46,9 +44,19 @@ from camrl_jax.checkpoint import (
 )
 from camrl_jax.config import ALGOS, ConfigError, TrainConfig, replay_capacity_for, validate
 from camrl_jax.envs import TASK_SETS, TaskEnv, UnknownTaskSetError, get_task_set, make_env
+from camrl_jax.errors import NonFiniteError  # re-exported: `from camrl_jax.train import`
 from camrl_jax.evaluate import evaluate
+from camrl_jax.interrupt import RunInterrupted, StopRequest
 from camrl_jax.logging import RunLogger, provenance
 from camrl_jax.results import write_results
+from camrl_jax.run_dir import (
+    check_run_dir,
+    claim_run_dir,
+    has_checkpoint,
+    keep_metrics_before,
+    latest_epoch,
+    run_dir_for,
+)
 from camrl_jax.sharding import (
     acting_device,
     create_sharded,
@@ -70,80 +78,6 @@ WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
 # tasks can be built apart (CAMRL's curriculum mode and the on-policy loop run in one process).
 MULTI_PROCESS_SUITES = ("metaworld", "atari")
 MULTI_PROCESS_ALGOS = tuple(a for a in ALGOS if a not in ("camrl", "ac"))
-
-
-class NonFiniteError(RuntimeError):
-    """A loss or action became NaN or inf; the message names the task and the quantity."""
-
-
-def run_dir_for(cfg: TrainConfig) -> Path:
-    """`cfg.out`, or `runs/<tasks>-<algo>-seed<seed>-<timestamp>` (a task list's names joined
-    by `+`)."""
-    if cfg.out:
-        return Path(cfg.out)
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    tasks = "+".join(x.strip() for x in cfg.tasks.split(","))
-    return Path("runs") / f"{tasks}-{cfg.algo}-seed{cfg.seed}-{stamp}"
-
-
-def has_checkpoint(run_dir: Path) -> bool:
-    """Whether `run_dir` holds a committed checkpoint (see `camrl_jax.checkpoint`)."""
-    folder = Path(run_dir) / "checkpoints"
-    return folder.is_dir() and any(
-        p.name.isdigit() and (p / "commit_success.txt").exists() for p in folder.iterdir()
-    )
-
-
-RUN_MARKER = ".camrl_jax-run"  # the first file of every run directory: `is_run_dir` looks for it
-
-
-def is_run_dir(run_dir: Path) -> bool:
-    """Whether `run_dir` holds a run of this project: its `RUN_MARKER`, or (a run written before
-    the marker existed) a committed checkpoint or a `config.json` of this project's form."""
-    run_dir = Path(run_dir)
-    if (run_dir / RUN_MARKER).is_file() or has_checkpoint(run_dir):
-        return True
-    try:
-        config = json.loads((run_dir / "config.json").read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return False
-    return isinstance(config, dict) and {"config", "task_names"} <= set(config)
-
-
-def check_run_dir(run_dir: Path) -> Path:
-    """Refuse an OUT that is not safe to write into, before anything is written: a file, a
-    directory that holds something other than a run of this project (naming what it holds), or
-    one that holds a run without a checkpoint (a run with a checkpoint is resumed instead)."""
-    run_dir = Path(run_dir)
-    if run_dir.exists() and not run_dir.is_dir():
-        raise ConfigError(f"OUT '{run_dir}' is a file, not a directory; give a new or empty one")
-    entries = sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else []
-    if entries and not is_run_dir(run_dir):
-        shown = ", ".join(entries[:5]) + (
-            f" and {len(entries) - 5} more" if len(entries) > 5 else ""
-        )
-        raise ConfigError(
-            f"OUT '{run_dir}' holds files that are not a camrl_jax run ({shown}); give a new or "
-            "empty directory (nothing was written)"
-        )
-    if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
-        raise ConfigError(
-            f"run directory '{run_dir}' already holds a run but no checkpoint to resume from; "
-            "choose another OUT"
-        )
-    return run_dir
-
-
-def claim_run_dir(run_dir: Path) -> None:
-    """Create `run_dir` (checked by `check_run_dir`) and write its `RUN_MARKER`; a directory
-    that cannot be created is refused with the reason."""
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        marker = run_dir / RUN_MARKER
-        if not marker.exists():
-            marker.write_text(json.dumps({"project": "camrl_jax"}) + "\n", encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(f"cannot create the run directory '{run_dir}': {e.strerror}") from None
 
 
 class EpisodeStats:
@@ -493,26 +427,35 @@ class Trainer:
         (SPEC section 12): `(mean return [T], success rate [T])`. The training episodes are not
         touched: the environments' state is saved before and restored after, so they continue
         where they were (a suite that cannot save its state, Atari, restarts them). The replay
-        buffer never sees an evaluation step."""
+        buffer never sees an evaluation step. A NaN or inf in it raises `NonFiniteError` (on
+        every process together, as in training)."""
         acting = self._acting_copy(self.state, one_device=True)
         policy = lambda obs: np.asarray(self._act_deterministic(acting, self._all_rows(obs)))[
             self.local
         ]
         training = self.env.get_state()
         with self.env.evaluation():
-            result = evaluate(self.env, policy, episodes)
+            try:
+                result = evaluate(self.env, policy, episodes)
+            except NonFiniteError as e:
+                if self.processes == 1:
+                    raise
+                self._local_error = self._local_error or e  # raised by `_agree_finite` below
+                result = (np.full(self.env.num_tasks, np.nan),) * 2
         if training is not None:
             self.env.set_state(training)
         else:
             self.obs = self.env.reset()
             self.stats.discard_running()
+        self._agree_finite()
         return tuple(self._gather(r) for r in result)
 
     # --- the run ------------------------------------------------------------------------------
-    def run(self, run_dir: Path) -> Path:
+    def run(self, run_dir: Path, stop: StopRequest | None = None) -> Path:
         """Prefill, train `cfg.epochs` epochs, evaluate periodically, checkpoint, write the run
         directory. A directory with a checkpoint is resumed from its latest one: `metrics.jsonl`
-        keeps the epochs before it and the run goes on from there."""
+        keeps the epochs before it and the run goes on from there. Once `stop` holds a signal
+        the run ends after the epoch it is in, with a checkpoint, raising `RunInterrupted`."""
         run_dir = check_run_dir(Path(run_dir))
         resumed = has_checkpoint(run_dir)
         distributed.barrier("run directory checked")  # before process 0 writes into it
@@ -525,12 +468,14 @@ class Trainer:
                 if distributed.is_main():
                     keep_metrics_before(run_dir / "metrics.jsonl", self.epoch)
                     print(f"resuming {run_dir} after epoch {self.epoch}", file=sys.stderr)
-            self._train(run_dir, checkpointer, resumed)
+            self._train(run_dir, checkpointer, resumed, stop or StopRequest())
         finally:
             checkpointer.close()
         return run_dir
 
-    def _train(self, run_dir: Path, checkpointer: Checkpointer, resumed: bool) -> None:
+    def _train(
+        self, run_dir: Path, checkpointer: Checkpointer, resumed: bool, stop: StopRequest
+    ) -> None:
         cfg = self.cfg
         main = distributed.is_main()
         logger = RunLogger(run_dir, self.task_names) if main else None
@@ -571,10 +516,13 @@ class Trainer:
                     if cfg.ckpt_every
                     else (time.perf_counter() - last_save >= CKPT_SECONDS)
                 )
-                if due or last:
+                stopping = stop.signum is not None and not last
+                if due or last or stopping:
                     checkpointer.save(self.epoch, self.checkpoint_arrays(), self.checkpoint_host())
                     last_save = time.perf_counter()
                 progress.set_postfix(epoch=epoch + 1)
+                if stopping:
+                    raise RunInterrupted(stop.signum, saved=True, run_dir=run_dir, epoch=self.epoch)
         finally:
             progress.close()
             if logger is not None:
@@ -622,13 +570,8 @@ class Trainer:
         """Continue from the latest checkpoint: refuse one of another config (naming the
         fields) or other arrays, else load everything `checkpoint_arrays`/`_host` saved."""
         _, host = checkpointer.restore_host()
-        check_compatible(host["config"], self.cfg, ignore=RESUMABLE_FIELDS)
-        if host["epoch"] > self.cfg.epochs:
-            raise ConfigError(
-                f"the checkpoint in {checkpointer.directory} is after epoch {host['epoch']}; "
-                f"epochs={self.cfg.epochs} would drop epochs already trained: choose epochs >= "
-                f"{host['epoch']}"
-            )
+        check_compatible(host["config"], self.cfg, RESUMABLE_FIELDS, TrainConfig())
+        check_epochs_after(checkpointer.directory, host["epoch"], self.cfg.epochs)
         like = abstract(self.checkpoint_arrays())
         self.state = self.replay = None  # free the fresh arrays before reading the saved ones
         arrays, host = checkpointer.restore(None, like)
@@ -726,11 +669,18 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
     capacity = saved_replay_capacity(cfg, run_dir) if has_checkpoint(run_dir) else None
     if distributed.is_main():
         claim_run_dir(run_dir)
-    trainer = make_trainer(cfg, env, replay_capacity=capacity)
-    try:
-        return trainer.run(run_dir)
-    finally:
-        trainer.close()
+    # One process stops on a signal at an epoch's end; several would have to agree first.
+    stop = StopRequest() if distributed.process().count == 1 else None
+    with stop or contextlib.nullcontext():
+        try:
+            trainer = make_trainer(cfg, env, replay_capacity=capacity)
+            try:
+                return trainer.run(run_dir, stop)
+            finally:
+                trainer.close()
+        except RunInterrupted as e:  # (a second signal: raised wherever the run was)
+            e.run_dir, e.epoch = run_dir, latest_epoch(run_dir) if e.epoch is None else e.epoch
+            raise
 
 
 def saved_replay_capacity(cfg: TrainConfig, run_dir: Path) -> int:
@@ -739,27 +689,15 @@ def saved_replay_capacity(cfg: TrainConfig, run_dir: Path) -> int:
     config fits `cfg`, before any environment is built."""
     with Checkpointer(run_dir) as checkpointer:
         _, host = checkpointer.restore_host()
-    check_compatible(host["config"], cfg, ignore=RESUMABLE_FIELDS)
+    check_compatible(host["config"], cfg, RESUMABLE_FIELDS, TrainConfig())
+    check_epochs_after(run_dir, host["epoch"], cfg.epochs)
     return int(host["replay_capacity_per_task"])
 
 
-def keep_metrics_before(path: Path, epoch: int) -> None:
-    """Keep the records of epochs `< epoch` in `metrics.jsonl` (those after the checkpoint are
-    trained again); the others, and a line cut off by a kill, move to `metrics.dropped.jsonl`.
-    The file is replaced atomically."""
-    if not path.exists():
-        return
-    keep, drop = [], []
-    for line in path.read_text(encoding="utf-8").splitlines(keepends=True):
-        try:
-            before = json.loads(line)["epoch"] < epoch
-        except (ValueError, KeyError, TypeError):
-            before = False
-        (keep if before and line.endswith("\n") else drop).append(line)
-    if not drop:
-        return
-    with open(path.with_name("metrics.dropped.jsonl"), "a", encoding="utf-8") as f:
-        f.writelines(line if line.endswith("\n") else line + "\n" for line in drop)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text("".join(keep), encoding="utf-8")
-    os.replace(tmp, path)
+def check_epochs_after(run_dir: Path, done: int, epochs: int) -> None:
+    """ConfigError unless a resume's `epochs` keeps the `done` epochs of its checkpoint."""
+    if done > epochs:
+        raise ConfigError(
+            f"the checkpoint in {run_dir} is after epoch {done}; epochs={epochs} would drop "
+            f"epochs already trained: choose epochs >= {done}"
+        )

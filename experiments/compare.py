@@ -6,7 +6,9 @@ budget, one table.
     python experiments/compare.py --tasks mt10 --algos "" --presets default,amrl,c0 --seeds 3
     python experiments/compare.py --tasks mt10 --algos camrl --distral-grid --seeds 3
 
-Each run goes to `<out>/<algo>/seed<s>/` (a full run directory; seeds 0..n-1), each preset's
+Every `TrainConfig` field is a flag as in `run.py` (`--help`): `--seed` is the first seed,
+`--out` the comparison's folder, and each of `--algos` replaces `--algo`. Each run goes to
+`<out>/<algo>/seed<s>/` (a full run directory; seeds seed..seed+n-1), each preset's
 CAMRL runs to `<out>/camrl-<preset>/seed<s>/`; with `--distral-grid` the paper's nine Distral
 settings `(1/beta, epsilon)` run as columns `distral-ib<1/beta>-lr<epsilon>` (the paper reports
 the best one). A finished run is reused only if its stored configuration equals the requested
@@ -21,15 +23,16 @@ comparison figures (experiments/figures.py) to `<out>/figures/`.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import hashlib
 import json
 import subprocess
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from run import _OneLineParser, config_from_args, parse_args
 from tables import (
     ABLATION_PREFIX,
     TableError,
@@ -39,7 +42,7 @@ from tables import (
 )
 
 from camrl_jax.aggregate import BOOTSTRAP_REPS
-from camrl_jax.config import config_differences, config_fields
+from camrl_jax.config import TrainConfig, config_differences, config_fields
 
 
 def finished(run_dir: Path, epochs: int) -> bool:
@@ -81,7 +84,7 @@ def place_run(out: Path, column: str, seed: int, cfg):
         stored = stored_config(run_dir)
         if stored is None:
             return run_dir, wanted
-        differ = config_differences(stored, wanted)
+        differ = config_differences(stored, wanted, defaults=TrainConfig())
         if not differ:
             return run_dir, wanted
         shown = "; ".join(f"{name}: {a!r} there, {b!r} here" for name, a, b in differ)
@@ -92,7 +95,7 @@ def place_run(out: Path, column: str, seed: int, cfg):
 def set_aside_if_unresumable(run_dir: Path) -> None:
     """A run directory with records but no checkpoint cannot be resumed: move it to
     `<dir>.interrupted-<time>` (nothing is deleted) so the run starts again."""
-    from camrl_jax.train import has_checkpoint
+    from camrl_jax.run_dir import has_checkpoint
 
     if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
         stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -137,11 +140,6 @@ def distral_column(inv_beta: float, lr: float) -> str:
     return f"distral-ib{inv_beta:g}-lr{lr:g}"
 
 
-def distral_args(distral) -> list[str]:
-    """`run.py` options of a Distral setting."""
-    return ["--distral-inv-beta", repr(distral.inv_beta), "--distral-lr", repr(distral.lr)]
-
-
 def algorithm_columns(args) -> list[str]:
     """The columns of the algorithm table: `--algos`, then the Distral grid's."""
     from camrl_jax.config import DISTRAL_GRID
@@ -150,29 +148,26 @@ def algorithm_columns(args) -> list[str]:
     return _names(args.algos) + grid
 
 
-def run_options(args, algo: str, preset_name: str, distral, seed: int) -> list[str]:
-    """The `run.py` options of one run (all but `--out`)."""
-    options = [
-        *("--tasks", args.tasks, "--algo", algo, "--seed", str(seed), "--preset", preset_name),
-        *(["--prior", args.prior] if args.prior else []),
-        *(distral_args(distral) if algo == "distral" else []),
-    ]
-    for flag in ("epochs", "envs", "curriculum", "eval_episodes", "final_eval_episodes"):
-        value = getattr(args, flag)
-        if value not in (None, ""):
-            options += [f"--{flag.replace('_', '-')}", str(value)]
-    for flag in ("kappa", "radius"):
-        if getattr(args, flag, None) is not None:
-            options += [f"--{flag}", repr(getattr(args, flag))]
-    if getattr(args, "omega_through_adam", False):
-        options.append("--omega-through-adam")
-    return options
+def explicit_camrl(args, base) -> dict:
+    """The `camrl.*` fields the command line set beyond `--preset`'s (`{field: value}`): every
+    preset column keeps them."""
+    from camrl_jax.config import preset
+
+    default = preset(args.preset)
+    return {
+        f.name: getattr(base.camrl, f.name)
+        for f in dataclasses.fields(default)
+        if getattr(base.camrl, f.name) != getattr(default, f.name)
+    }
 
 
-def _plan(args, out: Path) -> dict:
-    """`{(column, seed): (run directory, TrainConfig, run.py options)}` of every run, each config
-    the one `run.py` builds from those options; raises ConfigError."""
-    from camrl_jax.config import DISTRAL_GRID, ConfigError, DistralConfig, validate
+def _plan(args, base, out: Path) -> dict:
+    """`{(column, seed): (run directory, TrainConfig, run.py options)}` of every run: `base` (the
+    command line's config) with each column's algorithm, preset and Distral setting, and each
+    seed; the options are the flags that rebuild that config (`camrl_jax.cli.to_args`). Raises
+    ConfigError."""
+    from camrl_jax.cli import to_args
+    from camrl_jax.config import DISTRAL_GRID, ConfigError, preset, validate
     from camrl_jax.envs import TASK_SETS
 
     algos, presets = _names(args.algos), _names(args.presets)
@@ -185,82 +180,61 @@ def _plan(args, out: Path) -> dict:
             f"unknown baseline {args.baseline!r}; valid choices: the compared algorithms "
             f"{', '.join(algorithm_columns(args))}"
         )
-    columns = [(algo, algo, args.preset, DistralConfig()) for algo in algos]
-    columns += [(f"{ABLATION_PREFIX}{name}", "camrl", name, DistralConfig()) for name in presets]
+    explicit, distral = explicit_camrl(args, base), base.distral
+    columns = [(algo, algo, args.preset, distral) for algo in algos]
+    columns += [(f"{ABLATION_PREFIX}{name}", "camrl", name, distral) for name in presets]
     if args.distral_grid:
         columns += [
-            (distral_column(b, e), "distral", args.preset, DistralConfig(inv_beta=b, lr=e))
+            (distral_column(b, e), "distral", args.preset, distral.__class__(distral.alpha, b, e))
             for b, e in DISTRAL_GRID
         ]
     plan = {}
-    for column, algo, preset_name, distral in columns:
-        for seed in range(args.seeds):
-            options = run_options(args, algo, preset_name, distral, seed)
-            cfg = validate(config_from_args(parse_args(options)), tuple(TASK_SETS))
+    for column, algo, preset_name, distral_cfg in columns:
+        for seed in range(base.seed, base.seed + args.seeds):
+            cfg = base.replace(
+                algo=algo,
+                seed=seed,
+                out="",
+                camrl=preset(preset_name, **explicit),
+                distral=distral_cfg,
+            )
+            cfg = validate(cfg, tuple(TASK_SETS))
             run_dir, cfg = place_run(out, column, seed, cfg)
-            plan[column, seed] = (run_dir, cfg, [*options, "--out", str(run_dir)])
+            plan[column, seed] = (run_dir, cfg, to_args(cfg))
     return plan
 
 
+@dataclass(frozen=True)
+class CompareOptions:
+    """Options of `compare.py`; the runs' settings are `TrainConfig`'s flags (module docstring)."""
+
+    algos: str = "camrl,sac"  # comma-separated algorithms, one column each (replace --algo)
+    presets: str = ""  # comma-separated CAMRL presets, each a column of the ablation table
+    preset: str = "default"  # the CAMRL preset of --algos camrl
+    net: str = "paper"  # network preset of every run (config.NETS)
+    seeds: int = 1  # seeds seed..seed+n-1 of every column
+    distral_grid: bool = False  # also Distral at the paper's nine (1/beta, epsilon) settings
+    baseline: str = ""  # an algorithm of --algos: probability of improvement, paired differences
+    bootstrap_reps: int = BOOTSTRAP_REPS  # bootstrap replications of every confidence interval
+    figures: bool = True  # draw the comparison figures
+
+
 def parse_compare_args(argv=None):
-    """The command line of `make compare` (see the module docstring)."""
-    p = _OneLineParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", default="mt10")
-    p.add_argument("--algos", default="camrl,sac", help="comma-separated algorithms")
-    p.add_argument(
-        "--presets",
-        default="",
-        help="comma-separated CAMRL ablation presets (default, no_mode_switch, amrl, a_inf, "
-        "...); each runs to <out>/camrl-<preset>/ and an ablation table is written",
-    )
-    p.add_argument("--seeds", type=int, default=1, help="seeds 0..n-1 per algorithm / preset")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--envs")
-    p.add_argument("--curriculum", help="MiniGrid: mrcl (default) or none, for every algorithm")
-    p.add_argument("--eval-episodes", type=int, help="evaluation episodes per task (default 10)")
-    p.add_argument(
-        "--final-eval-episodes", type=int, help="final evaluation episodes per task (default 50)"
-    )
-    p.add_argument(
-        "--distral-grid",
-        action="store_true",
-        help="also run Distral at the paper's nine (1/beta, epsilon) settings",
-    )
-    p.add_argument("--preset", default="default", help="the CAMRL preset of --algos camrl")
-    p.add_argument("--prior", default="")
-    p.add_argument("--kappa", type=float, help="CAMRL's weight of Omega_t (every CAMRL run)")
-    p.add_argument("--radius", type=float, help="CAMRL's l1-ball radius (every CAMRL run)")
-    p.add_argument(
-        "--omega-through-adam",
-        action="store_true",
-        help="CAMRL: Omega's parameter terms through Adam (the literal form; every CAMRL run)",
-    )
-    p.add_argument(
-        "--baseline",
-        default="",
-        help="an algorithm of --algos: report every other's probability of improvement over it "
-        "and the paired per-seed differences",
-    )
-    p.add_argument(
-        "--bootstrap-reps",
-        type=int,
-        default=BOOTSTRAP_REPS,
-        help=f"bootstrap replications of every confidence interval (default {BOOTSTRAP_REPS})",
-    )
-    p.add_argument("--no-figures", action="store_true", help="do not draw the comparison figures")
-    p.add_argument("--out", help="default runs/compare-<tasks>-<time>")
-    return p.parse_args(argv)
+    """`(CompareOptions, TrainConfig)` of `make compare`'s command line."""
+    from camrl_jax.cli import parse
+
+    return parse(CompareOptions, argv, description=__doc__.splitlines()[0], prog="compare.py")
 
 
 def main(argv=None) -> int:
-    args = parse_compare_args(argv)
     from camrl_jax.config import ConfigError
     from camrl_jax.envs import get_task_set
 
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = Path(args.out or f"runs/compare-{args.tasks}-{stamp}")
     try:
-        plan = _plan(args, out)
+        args, base = parse_compare_args(argv)
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = Path(base.out or f"runs/compare-{base.tasks}-{stamp}")
+        plan = _plan(args, base, out)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -273,7 +247,7 @@ def main(argv=None) -> int:
     except TableError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    suite = get_task_set(args.tasks).suite
+    suite = get_task_set(base.tasks).suite
     columns = algorithm_columns(args)
     algos = {c: r for c, r in runs.items() if c in columns}
     presets = {c[len(ABLATION_PREFIX) :]: r for c, r in runs.items() if c not in algos}
@@ -286,7 +260,7 @@ def main(argv=None) -> int:
         preset_dirs = {c[len(ABLATION_PREFIX) :]: d for c, d in dirs.items() if c not in algos}
         print(ablation_table(out, presets, baseline=base, run_dirs=preset_dirs, **common))
         print(f"ablation table written to {out / 'ablation.md'}")
-    if not args.no_figures:
+    if args.figures:
         _figures(dirs, out / "figures", args.bootstrap_reps)
     return 0
 

@@ -1,181 +1,50 @@
 """`make experiment`: train one run and write its directory (see README for the options).
 
-Bad input (unknown task set or algorithm, invalid number, a missing optional simulator) prints
-one line naming the bad value and the valid choices (or how to install), and exits with code 2;
-a NaN/inf in training exits with code 1.
+Every field of `camrl_jax.config.TrainConfig` is a flag (`--help` lists them with their
+defaults); `--out <run>` alone resumes a run with its stored configuration. Bad input (unknown
+task set or algorithm, invalid number, a missing optional simulator) prints one line naming the
+bad value and the valid choices (or how to install) and exits with code 2; a NaN/inf in training
+exits with code 1; a run stopped by SIGINT / SIGTERM saves a checkpoint, prints the command that
+resumes it and exits with 130 / 143.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 from camrl_jax.sharding import use_all_cpu_cores
 
 
-class _OneLineParser(argparse.ArgumentParser):
-    def error(self, message: str):
-        print(f"error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+@dataclass(frozen=True)
+class RunOptions:
+    """Options of `run.py` that are not part of a run's configuration."""
+
+    preset: str = "default"  # CAMRL preset (config.PRESETS): the camrl.* defaults
+    net: str = "paper"  # network preset (config.NETS): paper 128-64-32-16, metaworld 400-400-400
+    seeds: int = 1  # this many seeds one after another, each in <out>/seed<s>/ (paper: 5)
+    resume: bool = False  # continue the newest resumable run of these tasks, algo and seed(s)
+    figures: bool = True  # draw the run's figures
+    cpu_acting_device: bool = False  # CPU only: one more host device for acting (slower on 2 cores)
+    coordinator: str | None = None  # multi-process: HOST:PORT of process 0 (or CAMRL_COORDINATOR)
+    num_processes: int | None = None  # multi-process: how many (or CAMRL_NUM_PROCESSES)
+    process_id: int | None = None  # multi-process: this one's id, 0..N-1 (or CAMRL_PROCESS_ID)
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    p = _OneLineParser(description=__doc__.splitlines()[0])
-    p.add_argument(
-        "--tasks",
-        default="mt10",
-        help="task set: mt10, mt50, mt3, mt1, minigrid9, cheetah-vel, ant-dir, atari10",
-    )
-    p.add_argument(
-        "--algo",
-        default="camrl",
-        help="algorithm: camrl (default), sac, ac, mtsac, mhsac, pcgrad, distral, softmodule, "
-        "yolor",
-    )
-    p.add_argument("--preset", default="default", help="CAMRL ablation preset (see README)")
-    p.add_argument("--prior", default="", help="prior difficulty ranking for term5: mt10")
-    p.add_argument("--kappa", type=float, help="CAMRL: weight of Omega_t (default: the preset's)")
-    p.add_argument(
-        "--radius",
-        type=float,
-        help="CAMRL: l1-ball radius of each row of B (default: the preset's)",
-    )
-    p.add_argument(
-        "--omega-through-adam",
-        action="store_true",
-        help="CAMRL: Omega's parameter terms in the loss Adam sees (the literal form), instead of "
-        "a decoupled step after Adam",
-    )
-    p.add_argument("--epochs", type=int, help="epochs of steps_per_epoch env steps per task")
-    p.add_argument("--seed", type=int, help="random seed (the first one, with --seeds)")
-    p.add_argument(
-        "--seeds",
-        type=int,
-        help="run this many seeds one after another, each in <out>/seed<s>/ (default 1)",
-    )
-    p.add_argument(
-        "--out",
-        help="run directory (default runs/<tasks>-<algo>-seed<seed>-<time>); one that holds a "
-        "checkpoint is resumed",
-    )
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue the newest run of these tasks, algorithm and seed(s) under runs/ (or --out)",
-    )
-    p.add_argument(
-        "--ckpt-every",
-        type=int,
-        help="checkpoint every this many epochs (default 0: about every 10 minutes)",
-    )
-    p.add_argument("--envs", help="async (subprocess workers, default) or sync (in-process)")
-    p.add_argument("--curriculum", help="MiniGrid training curriculum: mrcl (default) or none")
-    p.add_argument("--steps-per-epoch", type=int, help="K env steps per task per epoch")
-    p.add_argument("--prefill", type=int, help="random-action steps per task before epoch 0")
-    p.add_argument("--eval-every", type=int, help="evaluate every this many epochs")
-    p.add_argument(
-        "--eval-episodes", type=int, help="deterministic evaluation episodes per task (default 10)"
-    )
-    p.add_argument(
-        "--final-eval-episodes",
-        type=int,
-        help="evaluation episodes per task after the last epoch (default 50)",
-    )
-    p.add_argument("--replay-capacity", type=int, help="transitions per task (0 = auto)")
-    p.add_argument("--batch-size", type=int, help="transitions per task per update")
-    p.add_argument("--distral-inv-beta", type=float, help="Distral's entropy cost 1/beta")
-    p.add_argument("--distral-lr", type=float, help="Distral's learning rate epsilon")
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    p.add_argument("--no-figures", action="store_true", help="do not draw the run's figures")
-    p.add_argument(
-        "--host-loop",
-        action="store_true",
-        help="Brax: step the environments from Python instead of running epochs on device",
-    )
-    p.add_argument(
-        "--devices",
-        type=int,
-        help="devices the task axis is split over; must divide the task count (default 0: the "
-        "most that divide it; on a CPU, one host device per core)",
-    )
-    p.add_argument(
-        "--no-overlap",
-        action="store_true",
-        help="act with the newest parameters and wait for each update (default: act with the "
-        "previous update's while the next one runs)",
-    )
-    p.add_argument(
-        "--cpu-acting-device",
-        action="store_true",
-        help="CPU-only machines: keep one more host device for acting, so that acting overlaps "
-        "the updates (off by default: on 2 cores it slowed the updates more than it gained)",
-    )
-    multi = p.add_argument_group(
-        "multi-process runs (or CAMRL_COORDINATOR, CAMRL_NUM_PROCESSES, CAMRL_PROCESS_ID)"
-    )
-    multi.add_argument("--coordinator", help="HOST:PORT of process 0, the coordinator")
-    multi.add_argument("--num-processes", type=int, help="how many processes take part")
-    multi.add_argument("--process-id", type=int, help="this process's id, 0 .. N-1")
-    return p.parse_args(argv)
+def parse_args(argv=None):
+    """`(RunOptions, TrainConfig)` of a command line (`camrl_jax.cli.parse`)."""
+    from camrl_jax.cli import parse
 
-
-def config_from_args(args: argparse.Namespace):
-    from camrl_jax.config import DistralConfig, SACConfig, TrainConfig, preset
-
-    fields = (
-        "tasks",
-        "algo",
-        "epochs",
-        "seed",
-        "out",
-        "envs",
-        "curriculum",
-        "steps_per_epoch",
-        "prefill",
-        "eval_every",
-        "eval_episodes",
-        "final_eval_episodes",
-        "replay_capacity",
-        "ckpt_every",
-        "devices",
-    )
-    changes = {f: getattr(args, f) for f in fields if getattr(args, f) not in (None, "")}
-    if args.preset == "paper" and args.epochs is None:
-        from camrl_jax.config import PAPER_PROTOCOL
-
-        changes["epochs"] = PAPER_PROTOCOL["epochs"]
-    sac = SACConfig() if args.batch_size is None else SACConfig(batch_size=args.batch_size)
-    camrl_changes = {
-        k: getattr(args, k) for k in ("kappa", "radius") if getattr(args, k) is not None
-    }
-    if args.prior:
-        camrl_changes["prior"] = args.prior
-    if args.omega_through_adam:
-        camrl_changes["omega_through_adam"] = True
-    camrl = preset(args.preset, **camrl_changes)
-    distral = {
-        k: v
-        for k, v in (("inv_beta", args.distral_inv_beta), ("lr", args.distral_lr))
-        if v is not None
-    }
-    return TrainConfig(
-        **changes,
-        progress=not args.no_progress,
-        on_device=not args.host_loop,
-        overlap=not args.no_overlap,
-        sac=sac,
-        camrl=camrl,
-        distral=DistralConfig(**distral),
-    )
+    return parse(RunOptions, argv, description=__doc__.splitlines()[0], prog="run.py")
 
 
 def main(argv=None) -> int:
-    args = parse_args(argv)
     from camrl_jax import distributed
     from camrl_jax.config import ConfigError
 
     try:
+        args, cfg = parse_args(argv)
         launch = distributed.launch_options(args.coordinator, args.num_processes, args.process_id)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -183,21 +52,22 @@ def main(argv=None) -> int:
     processes = launch[1] if launch else 1
     # (a bad --devices is refused with the rest of the config below)
     use_all_cpu_cores(
-        max(args.devices // processes, 1) if args.devices else None, args.cpu_acting_device
+        max(cfg.devices // processes, 1) if cfg.devices else None, args.cpu_acting_device
     )
     if launch:
         distributed.initialize(*launch)
     from camrl_jax.checkpoint import CheckpointError, CheckpointMismatchError
     from camrl_jax.envs import MissingDependencyError
+    from camrl_jax.interrupt import RunInterrupted
     from camrl_jax.train import NonFiniteError, train
 
     try:
-        cfg = config_from_args(args)
         if args.resume and not cfg.out:
-            cfg = cfg.replace(out=str(latest_run(cfg, seeds_of(args))))
+            cfg = cfg.replace(out=str(latest_run(cfg, args.seeds)))
+            print(f"--resume: resuming {cfg.out}, the newest resumable run of these settings")
         if args.resume and not Path(cfg.out).is_dir():
             raise ConfigError(f"--resume: there is no run directory {cfg.out} to resume")
-        configs = seed_configs(cfg, seeds_of(args))
+        configs = seed_configs(cfg, args.seeds)
         run_dirs = []
         for cfg in configs:
             run_dirs.append(train(cfg))
@@ -208,7 +78,10 @@ def main(argv=None) -> int:
     except NonFiniteError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    if not args.no_figures and distributed.is_main():
+    except RunInterrupted as e:
+        print(interrupted_line(e, cfg.epochs), file=sys.stderr)
+        return e.exit_code
+    if args.figures and distributed.is_main():
         for run_dir in run_dirs:  # each run's own, then the seeds' together in <out>/figures
             _figures([run_dir], run_dir / "figures")
         if len(run_dirs) > 1:
@@ -216,13 +89,21 @@ def main(argv=None) -> int:
     return 0
 
 
-def seeds_of(args) -> int:
-    """`--seeds`, or the paper's 5 with `--preset paper`, else 1."""
-    from camrl_jax.config import PAPER_PROTOCOL
-
-    if args.seeds is not None:
-        return args.seeds
-    return PAPER_PROTOCOL["seeds"] if args.preset == "paper" else 1
+def interrupted_line(e, epochs: int) -> str:
+    """The one line a run stopped by a signal prints: where it stopped, what was saved, and
+    the command that resumes it (`--out` alone: the run directory holds its configuration)."""
+    resume = f"resume with: make experiment OUT={e.run_dir}"
+    if e.saved:
+        return (
+            f"{e.signal_name}: stopped after epoch {e.epoch} of {epochs} and saved a checkpoint "
+            f"in {e.run_dir}; {resume}"
+        )
+    if e.epoch is None:
+        return f"{e.signal_name}: stopped at once, before the first checkpoint; nothing to resume"
+    return (
+        f"{e.signal_name}: stopped at once; the checkpoint after epoch {e.epoch} in {e.run_dir} "
+        f"is kept; {resume}"
+    )
 
 
 def seed_configs(cfg, seeds: int) -> list:
@@ -245,16 +126,24 @@ def seed_configs(cfg, seeds: int) -> list:
 
 
 def latest_run(cfg, seeds: int) -> Path:
-    """`--resume` without `--out`: the newest run directory under `runs/` that `seed_configs`
-    and `camrl_jax.train.run_dir_for` would have named for these tasks, algorithm and seed."""
+    """`--resume` without `--out`: the newest resumable run directory under `runs/` that
+    `seed_configs` and `camrl_jax.run_dir.run_dir_for` would have named for these tasks,
+    algorithm and seed (with several seeds: the newest group with a resumable seed)."""
     from camrl_jax.config import ConfigError
+    from camrl_jax.run_dir import has_checkpoint
 
-    pattern = (
-        f"{cfg.tasks}-{cfg.algo}-seed{cfg.seed}-*" if seeds == 1 else f"{cfg.tasks}-{cfg.algo}-2*"
+    tasks = "+".join(x.strip() for x in cfg.tasks.split(","))
+    pattern = f"{tasks}-{cfg.algo}-seed{cfg.seed}-*" if seeds == 1 else f"{cfg.tasks}-{cfg.algo}-2*"
+    resumable = (
+        has_checkpoint
+        if seeds == 1
+        else lambda group: any(has_checkpoint(p) for p in group.glob("seed*"))
     )
-    found = sorted(p for p in Path("runs").glob(pattern) if p.is_dir())
+    found = sorted(p for p in Path("runs").glob(pattern) if p.is_dir() and resumable(p))
     if not found:
-        raise ConfigError(f"--resume: no run directory runs/{pattern} to resume; give --out")
+        raise ConfigError(
+            f"--resume: no resumable run directory runs/{pattern} (one with a checkpoint); give OUT"
+        )
     return found[-1]
 
 

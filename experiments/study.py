@@ -27,24 +27,25 @@ three questions (`findings`); the figures go to `<out>/figures/`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare import _figures, place_run, plan_dirs, run_plan
-from run import _OneLineParser, config_from_args, parse_args
 from tables import TableError, load_runs, score_metric, suite_of, write_tables
 
 from camrl_jax.aggregate import BOOTSTRAP_REPS, paired_difference
 
-ARMS = {  # column: (algorithm, extra run.py options)
-    "sac": ("sac", ()),
-    "camrl-through-adam": ("camrl", ("--omega-through-adam",)),
-    "camrl": ("camrl", ()),
-    "camrl-transfer": ("camrl", ("--preset", "transfer")),
-    "camrl-no-mode-switch": ("camrl", ("--preset", "no_mode_switch")),
+ARMS = {  # arm: (algorithm, CAMRL preset, further camrl.* changes)
+    "sac": ("sac", "default", {}),
+    "camrl-through-adam": ("camrl", "default", {"omega_through_adam": True}),
+    "camrl": ("camrl", "default", {}),
+    "camrl-transfer": ("camrl", "transfer", {}),
+    "camrl-no-mode-switch": ("camrl", "no_mode_switch", {}),
 }
 BASELINE = "sac"
 NON_INFERIORITY = 0.05  # margin: CAMRL is non-inferior if the CI's lower end > -5% of SAC's mean
@@ -52,55 +53,51 @@ CKPT_EVERY = 5  # epochs between checkpoints: an interruption loses at most this
 MIN_SEEDS = 3  # fewer seeds support no claim (SPEC section 12)
 
 
+# The study's own defaults of the run settings (any TrainConfig flag changes them).
+STUDY_DEFAULTS = {
+    "tasks": "mt3",
+    "epochs": 30,
+    "ckpt_every": CKPT_EVERY,
+    "eval_episodes": 10,
+    "final_eval_episodes": 10,  # the table's scores
+}
+
+
+@dataclass(frozen=True)
+class StudyOptions:
+    """Options of `study.py`; the runs' settings are `TrainConfig`'s flags (`--tasks`,
+    `--epochs`, `--envs`, ...; the study's defaults: `STUDY_DEFAULTS`)."""
+
+    seeds: int = 5  # paired seeds seed..seed+n-1 of every arm
+    bootstrap_reps: int = BOOTSTRAP_REPS  # bootstrap replications of every confidence interval
+    figures: bool = True  # draw the figures
+
+
 def parse_study_args(argv=None):
-    p = _OneLineParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", default="mt3")
-    p.add_argument("--epochs", type=int, default=30)
-    p.add_argument("--seeds", type=int, default=5, help="paired seeds 0..n-1 of every arm")
-    p.add_argument("--envs", help="async (default) or sync")
-    p.add_argument("--eval-episodes", type=int, default=10, help="evaluation episodes per task")
-    p.add_argument(
-        "--final-eval-episodes",
-        type=int,
-        default=10,
-        help="episodes per task of the evaluation after the last epoch (the table's scores)",
-    )
-    p.add_argument("--bootstrap-reps", type=int, default=BOOTSTRAP_REPS)
-    p.add_argument("--no-figures", action="store_true", help="do not draw the figures")
-    p.add_argument("--out", help="default runs/study-<tasks>")
-    return p.parse_args(argv)
+    """`(StudyOptions, TrainConfig)` of `make study`'s command line."""
+    from camrl_jax.cli import parse
+    from camrl_jax.config import TrainConfig
+
+    defaults = TrainConfig(**STUDY_DEFAULTS)
+    return parse(StudyOptions, argv, defaults=defaults, description=__doc__.splitlines()[0])
 
 
-def run_options(args, algo: str, extra, seed: int) -> list[str]:
-    """The `run.py` options of one run (all but `--out`)."""
-    options = [
-        *("--tasks", args.tasks, "--algo", algo, "--seed", str(seed)),
-        *("--epochs", str(args.epochs), "--ckpt-every", str(CKPT_EVERY)),
-        *("--eval-episodes", str(args.eval_episodes)),
-        *("--final-eval-episodes", str(args.final_eval_episodes)),
-        *(["--envs", args.envs] if args.envs else []),
-        *extra,
-    ]
-    return options
-
-
-def plan(args, out: Path) -> dict:
-    """`{(arm, seed): (run directory, TrainConfig, run.py options)}`, seed-major; each config
-    the one run.py builds from those options. Raises ConfigError."""
-    from camrl_jax.config import ConfigError, validate
+def plan(args, base, out: Path) -> dict:
+    """`{(arm, seed): (run directory, TrainConfig, run.py options)}`, seed-major: `base` (the
+    command line's config) with each arm's algorithm and CAMRL settings. Raises ConfigError."""
+    from camrl_jax.cli import to_args
+    from camrl_jax.config import ConfigError, preset, validate
     from camrl_jax.envs import TASK_SETS
 
-    if args.seeds < 1 or args.epochs < 1:
-        raise ConfigError(
-            f"invalid seeds={args.seeds}, epochs={args.epochs}; both must be at least 1"
-        )
+    if args.seeds < 1:
+        raise ConfigError(f"invalid seeds={args.seeds}; it must be at least 1")
     runs = {}
-    for seed in range(args.seeds):
-        for arm, (algo, extra) in ARMS.items():
-            options = run_options(args, algo, extra, seed)
-            cfg = validate(config_from_args(parse_args(options)), tuple(TASK_SETS))
-            run_dir, cfg = place_run(out, arm, seed, cfg)
-            runs[arm, seed] = (run_dir, cfg, [*options, "--out", str(run_dir), "--no-figures"])
+    for seed in range(base.seed, base.seed + args.seeds):
+        for arm, (algo, preset_name, changes) in ARMS.items():
+            camrl = dataclasses.replace(preset(preset_name), **changes)
+            cfg = base.replace(algo=algo, seed=seed, out="", camrl=camrl)
+            run_dir, cfg = place_run(out, arm, seed, validate(cfg, tuple(TASK_SETS)))
+            runs[arm, seed] = (run_dir, cfg, [*to_args(cfg), "--no-figures"])
     return runs
 
 
@@ -170,12 +167,12 @@ def run_time(run_dirs) -> float:
 
 
 def main(argv=None) -> int:
-    args = parse_study_args(argv)
     from camrl_jax.config import ConfigError
 
-    out = Path(args.out or f"runs/study-{args.tasks}")
     try:
-        runs = plan(args, out)
+        args, base = parse_study_args(argv)
+        out = Path(base.out or f"runs/study-{base.tasks.replace(',', '+')}")
+        runs = plan(args, base, out)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -205,7 +202,7 @@ def main(argv=None) -> int:
     (out / "study.md").write_text(text + "\n", encoding="utf-8")
     print(text)
     print(f"study written to {out / 'study.md'}")
-    if not args.no_figures:
+    if args.figures:
         _figures(dirs, out / "figures", args.bootstrap_reps)
     return 0
 

@@ -18,6 +18,7 @@ rebuilds both from an existing compare directory.
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
 import json
@@ -29,7 +30,6 @@ from typing import NamedTuple
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from run import _OneLineParser
 
 from camrl_jax.aggregate import (
     BOOTSTRAP_REPS,
@@ -368,6 +368,14 @@ def _preset_order(results: dict) -> dict:
 
     known = [p for p in PRESETS if p in results]
     return {p: results[p] for p in known + sorted(set(results) - set(known))}
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """A bad option is one line on stderr and exit code 2 (not argparse's usage block)."""
+
+    def error(self, message: str):
+        print(f"error: {message}", file=sys.stderr)
+        raise SystemExit(2)
 
 
 def main(argv=None) -> int:

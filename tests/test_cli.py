@@ -24,11 +24,16 @@ import run  # noqa: E402
         (["--epochs", "-3"], ["epochs=-3"]),
         (["--epochs", "ten"], ["--epochs", "'ten'"]),
         (["--seed", "-1"], ["seed=-1"]),
-        (["--batch-size", "0"], ["batch_size=0"]),
+        (["--sac.batch-size", "0"], ["sac.batch_size=0"]),
+        (["--sac.hidden"], ["sac.hidden=()"]),
+        (["--sac.adam-eps", "0"], ["sac.adam_eps=0"]),
+        (["--epoch", "3"], ["--epoch", "perhaps you meant", "--epochs", "--help"]),
+        (["--net", "huge"], ["'huge'", "paper", "metaworld"]),
+        (["--tasks", "mt10", "--devices", "3"], ["devices=3", "10 tasks", "1, 2, 5, 10"]),
         (["--eval-episodes", "0"], ["eval_episodes=0", "positive integer"]),
         (["--final-eval-episodes", "0"], ["final_eval_episodes=0", "positive integer"]),
         (["--preset", "nope"], ["'nope'", "no_mode_switch", "lambda4_0"]),
-        (["--prior", "mt99"], ["'mt99'", "mt10"]),
+        (["--camrl.prior", "mt99"], ["'mt99'", "mt10"]),
         (["--seeds", "0"], ["seeds=0"]),
         (["--tasks", "mt3", "--curriculum", "mrcl"], ["'mrcl'", "'none'"]),
         (["--resume"], ["--resume", "no run directory", "to resume"]),
@@ -101,7 +106,7 @@ def test_compare_table_marks_the_best_and_reports_standard_errors(tmp_path):
 
 
 def test_seeds_run_one_after_another_in_their_own_directories(tmp_path):
-    cfg = run.config_from_args(run.parse_args(["--seed", "3", "--out", str(tmp_path / "x")]))
+    _, cfg = run.parse_args(["--seed", "3", "--out", str(tmp_path / "x")])
     configs = run.seed_configs(cfg, 3)
     assert [c.seed for c in configs] == [3, 4, 5]
     assert [c.out for c in configs] == [str(tmp_path / "x" / f"seed{s}") for s in (3, 4, 5)]
@@ -109,9 +114,8 @@ def test_seeds_run_one_after_another_in_their_own_directories(tmp_path):
 
 
 def test_paper_preset_is_the_papers_protocol():
-    args = run.parse_args(["--preset", "paper"])
-    cfg = run.config_from_args(args)
-    assert cfg.epochs == 10_000 and run.seeds_of(args) == 5
+    args, cfg = run.parse_args(["--preset", "paper"])
+    assert cfg.epochs == 10_000 and args.seeds == 5
     # the paper's values, written out (section 4 and the appendix; SPEC sections 2-7)
     paper = dict(
         warmup_epochs=10, a=1000.0, b=1 / 40, c=2.0, d=200.0, mu1=0.01, mu2=0.01, radius=0.05,
@@ -119,21 +123,99 @@ def test_paper_preset_is_the_papers_protocol():
         similarity="critic_cosine", mutual_pairs=3, mutual_episodes=1, mutual_horizon=200,
     )  # fmt: skip
     assert {k: getattr(cfg.camrl, k) for k in paper} == paper
+    assert cfg.sac.hidden == (128, 64, 32, 16)  # the appendix's network
     assert not cfg.camrl.omega_through_adam  # SPEC section 6's decision
-    assert run.config_from_args(run.parse_args([])).camrl == cfg.camrl  # and the defaults
-    args = run.parse_args(["--preset", "paper", "--epochs", "3", "--seeds", "2"])
-    assert run.config_from_args(args).epochs == 3 and run.seeds_of(args) == 2
+    assert run.parse_args([])[1].camrl == cfg.camrl  # and the defaults
+    args, cfg = run.parse_args(["--preset", "paper", "--epochs", "3", "--seeds", "2"])
+    assert cfg.epochs == 3 and args.seeds == 2
 
 
-def test_resume_finds_the_newest_matching_run(tmp_path, monkeypatch):
+def test_every_config_field_is_a_flag_and_presets_set_defaults():
+    _, cfg = run.parse_args(
+        ["--sac.hidden", "256", "256", "--camrl.kappa", "0.1", "--camrl.a", "inf", "--no-overlap",
+         "--camrl.zero-lambdas", "2", "3", "--sac.max-grad-norm", "10", "--distral.lr", "1e-3"]
+    )  # fmt: skip
+    assert cfg.sac.hidden == (256, 256) and cfg.camrl.kappa == 0.1 and cfg.camrl.a == float("inf")
+    assert not cfg.overlap and cfg.camrl.zero_lambdas == (2, 3) and cfg.sac.max_grad_norm == 10.0
+    assert cfg.distral.lr == 1e-3
+    _, cfg = run.parse_args(["--preset", "transfer", "--net", "metaworld", "--camrl.kappa", "1"])
+    assert (cfg.camrl.radius, cfg.camrl.kappa) == (1.0, 1.0)  # the preset's, then the flag
+    assert cfg.sac.hidden == (400, 400, 400)
+
+
+def test_to_args_rebuilds_the_config():
+    from camrl_jax.cli import to_args
+    from camrl_jax.config import TrainConfig, preset
+
+    cfg = TrainConfig(tasks="mt3", epochs=7, overlap=False, progress=False, envs="sync")
+    cfg = cfg.replace(camrl=preset("amrl", a=float("inf"), prior="mt10"))
+    cfg = cfg.replace(sac=cfg.sac.__class__(hidden=(8,), lr=1e-3, independent_init=True))
+    args = to_args(cfg)
+    assert "--no-overlap" in args and "--camrl.zero-lambdas" in args
+    assert run.parse_args(args)[1] == cfg
+    assert to_args(TrainConfig()) == []
+
+
+def test_help_lists_every_flag_with_its_default():
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "run.py", ), "--help"],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "COLUMNS": "200"},
+    )  # fmt: skip
+    assert proc.returncode == 0
+    for flag in ("--sac.hidden", "--camrl.kappa", "--ac.n-steps", "--distral.inv-beta"):
+        assert flag in proc.stdout
+    after = proc.stdout.split("--sac.hidden", 1)[1].split("--sac.lr", 1)[0]
+    assert "(default: 128 64 32 16)" in " ".join(after.split())
+
+
+def test_resume_finds_the_newest_resumable_run(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     for name in ("mt3-sac-seed0-20260101-000000", "mt3-sac-seed0-20260102-000000",
-                 "mt3-sac-seed1-20260103-000000", "mt3-camrl-seed0-20260104-000000",
-                 "mt3-sac-20260105-000000"):  # fmt: skip
-        (tmp_path / "runs" / name).mkdir(parents=True)
-    cfg = run.config_from_args(run.parse_args(["--tasks", "mt3", "--algo", "sac"]))
+                 "mt3-sac-seed0-20260103-000000", "mt3-sac-seed1-20260104-000000",
+                 "mt3-camrl-seed0-20260105-000000"):  # fmt: skip
+        commit = tmp_path / "runs" / name / "checkpoints" / "1" / "commit_success.txt"
+        commit.parent.mkdir(parents=True)
+        if name != "mt3-sac-seed0-20260103-000000":  # the newest holds no checkpoint
+            commit.write_text("")
+    (tmp_path / "runs" / "mt3-sac-20260106-000000" / "seed0" / "checkpoints" / "2").mkdir(
+        parents=True
+    )
+    (tmp_path / "runs" / "mt3-sac-20260105-000000" / "seed1" / "checkpoints" / "2").mkdir(
+        parents=True
+    )
+    (tmp_path / "runs/mt3-sac-20260105-000000/seed1/checkpoints/2/commit_success.txt").write_text(
+        ""
+    )
+    _, cfg = run.parse_args(["--tasks", "mt3", "--algo", "sac"])
     assert run.latest_run(cfg, seeds=1) == Path("runs/mt3-sac-seed0-20260102-000000")
     assert run.latest_run(cfg, seeds=2) == Path("runs/mt3-sac-20260105-000000")
+
+
+def test_out_alone_takes_the_stored_configuration(tmp_path):
+    """`--out <run>` of a run with a checkpoint: its config.json is the default; a flag given
+    changes it (train() then names the mismatch, or accepts a resumable field like epochs)."""
+    import json
+
+    from camrl_jax.config import TrainConfig, config_fields, preset
+
+    stored = TrainConfig(tasks="mt3", algo="sac", epochs=30, camrl=preset("a_inf"))
+    run_dir = tmp_path / "run"
+    (run_dir / "checkpoints" / "3").mkdir(parents=True)
+    (run_dir / "checkpoints" / "3" / "commit_success.txt").write_text("")
+    config = json.loads(json.dumps(config_fields(stored)))  # flat; config.json nests it:
+    nested = {}
+    for key, value in config.items():
+        *path, leaf = key.split(".")
+        node = nested
+        for part in path:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    del nested["sac"]["adam_eps"]  # a field added after the run was written keeps its default
+    (run_dir / "config.json").write_text(json.dumps({"config": nested, "task_names": []}))
+    _, cfg = run.parse_args(["--out", str(run_dir)])
+    assert cfg == stored.replace(out=str(run_dir))
+    assert cfg.camrl.a == float("inf")  # JSON's null
+    assert run.parse_args(["--out", str(run_dir), "--epochs", "40"])[1].epochs == 40
 
 
 def make_dry_run(*variables: str) -> subprocess.CompletedProcess:
@@ -169,3 +251,10 @@ def test_make_maps_booleans_and_forwards_args():
     assert "--resume" not in make_dry_run("RESUME=no").stdout
     assert "--no-overlap" in make_dry_run("OVERLAP=false").stdout
     assert make_dry_run("ARGS=--prefill 7").stdout.rstrip().endswith("--prefill 7")
+    # a variable not given passes no flag: `OUT=<run>` alone resumes with the stored settings
+    assert make_dry_run("OUT=runs/x").stdout.split() == [
+        ".venv/bin/python", "experiments/run.py", "--out", "runs/x"
+    ]  # fmt: skip
+    kappa = make_dry_run("KAPPA=0.5", "NET=metaworld", "OMEGA_THROUGH_ADAM=1").stdout
+    assert "--camrl.kappa 0.5" in kappa and "--net metaworld" in kappa
+    assert "--camrl.omega-through-adam" in kappa

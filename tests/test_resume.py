@@ -27,6 +27,7 @@ import numpy as np
 import pytest
 from conftest import TINY_SAC, FakeTaskEnv, tiny_train_config
 
+from camrl_jax.camrl.indicator import choose_mode
 from camrl_jax.checkpoint import (
     COMMIT_FILE,
     TMP_SUFFIX,
@@ -36,7 +37,8 @@ from camrl_jax.checkpoint import (
 )
 from camrl_jax.config import CAMRLConfig, ConfigError, TrainConfig
 from camrl_jax.envs.base import TaskEnv
-from camrl_jax.train import RUN_MARKER, WALL_CLOCK_FIELDS, keep_metrics_before, make_trainer, train
+from camrl_jax.run_dir import RUN_MARKER, keep_metrics_before
+from camrl_jax.train import WALL_CLOCK_FIELDS, make_trainer, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY_CAMRL = CAMRLConfig(warmup_epochs=1, fw_iters=2, mutual_pairs=1, mutual_horizon=5)
@@ -109,15 +111,23 @@ def train_killed_after(cfg, step: int, monkeypatch, env_class=FakeTaskEnv) -> No
 
 @pytest.mark.parametrize("algo", ["sac", "camrl"])
 def test_resumed_run_equals_the_uninterrupted_one(tmp_path, algo, monkeypatch):
+    """CAMRL is killed after epoch 1, whose mode draw (seed 0's first u: parallel) is in that
+    checkpoint, so that epoch 2's curriculum epoch needs the restored mode RNG."""
+    kill = 2 if algo == "camrl" else 1
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     train(config(whole, algo=algo, epochs=3), fake_env())
-    train_killed_after(config(parts, algo=algo, epochs=3), 1, monkeypatch)
-    assert [r["epoch"] for r in records(parts)] == [0]
+    train_killed_after(config(parts, algo=algo, epochs=3), kill, monkeypatch)
+    assert [r["epoch"] for r in records(parts)] == list(range(kill))
     train(config(parts, algo=algo, epochs=3), fake_env())  # the same OUT: resumes
     assert [r["epoch"] for r in records(parts)] == [0, 1, 2]
     assert records(parts) == records(whole)
     if algo == "camrl":  # mode draws and mutual evaluation ran after the resume too
         assert all("i_mul" in r and "performance" in r for r in records(whole))
+        assert [r["mode"] for r in records(parts)] == ["parallel", "parallel", "curriculum"]
+        # epoch 2 drew seed 0's second u; a mode RNG not restored would redraw the first
+        u = np.random.default_rng([0, 1]).uniform(size=2)
+        i_mul = records(parts)[2]["i_mul"]
+        assert choose_mode(i_mul, u[1]) and not choose_mode(i_mul, u[0])
     cfg = config(whole, algo=algo, epochs=3)
     assert_bitwise_equal(final_arrays(whole, cfg), final_arrays(parts, cfg))
 
@@ -128,13 +138,25 @@ class StatelessEnv(FakeTaskEnv):
     get_state = TaskEnv.get_state
 
 
-def test_resume_without_env_state_restarts_the_episodes(tmp_path, capsys):
-    train(config(tmp_path, algo="sac", epochs=1), StatelessEnv())
-    train(config(tmp_path, algo="sac", epochs=2), StatelessEnv())
+def test_resume_without_env_state_restarts_the_episodes(tmp_path, capsys, monkeypatch):
+    """Killed after epoch 0 (no evaluation yet), 4 steps into the 5-step episodes of rows
+    20..23 (16 prefill + 8 steps per task): the resumed run starts new episodes at row 24,
+    from the start state and with a running return of 0."""
+    cfg = config(tmp_path, algo="sac", epochs=2)
+    train_killed_after(cfg, 1, monkeypatch, StatelessEnv)
+    train(cfg, fake_env(StatelessEnv))
     assert (
         "cannot save its state; the resumed run restarts every episode" in capsys.readouterr().err
     )
     assert [r["epoch"] for r in records(tmp_path)] == [0, 1]
+    data = final_arrays(tmp_path, cfg, fake_env(StatelessEnv))["replay"].data
+    start = fake_env()._start
+    np.testing.assert_array_equal(data.obs[:, 24], start)  # the restarted episode's first obs
+    assert not np.allclose(data.next_obs[:, 23], start)  # ... where the old one was mid-way
+    np.testing.assert_array_equal(data.obs[:, 25], data.next_obs[:, 24])
+    # epoch 1 finished one episode per task, rows 24..28: its return holds none of rows 20..23
+    train_return = records(tmp_path)[1]["train_return"]
+    np.testing.assert_allclose(train_return, data.reward[:, 24:29].sum(1), rtol=1e-6)
 
 
 def test_checkpoint_of_another_config_is_refused(tmp_path):

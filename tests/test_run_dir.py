@@ -10,7 +10,8 @@ import pytest
 from conftest import FakeTaskEnv, tiny_train_config
 
 from camrl_jax.config import ConfigError
-from camrl_jax.train import RUN_MARKER, is_run_dir, train
+from camrl_jax.run_dir import RUN_MARKER, is_run_dir
+from camrl_jax.train import train
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 import run

@@ -21,7 +21,7 @@ ARGV = ["--tasks", "mt3", "--epochs", "2", "--seeds", "3", "--bootstrap-reps", "
 
 
 def test_the_arms_are_the_pre_registered_configurations(tmp_path):
-    plan = study.plan(study.parse_study_args(ARGV), tmp_path)
+    plan = study.plan(*study.parse_study_args(ARGV), tmp_path)
     assert list(plan)[:5] == [(arm, 0) for arm in study.ARMS]  # seed by seed
     cfg = {arm: plan[arm, 1][1] for arm in study.ARMS}
     assert cfg["sac"].algo == "sac" and cfg["camrl"].algo == "camrl"
@@ -37,7 +37,7 @@ def test_the_arms_are_the_pre_registered_configurations(tmp_path):
 def finished_study(out: Path, seeds: int, camrl_success: float) -> None:
     """Every planned run written finished with its exact configuration: sac succeeds on half
     the tasks' episodes, every CAMRL arm at `camrl_success` (seed-dependent noise added)."""
-    plan = study.plan(study.parse_study_args([*ARGV, "--seeds", str(seeds)]), out)
+    plan = study.plan(*study.parse_study_args([*ARGV, "--seeds", str(seeds)]), out)
     for (arm, seed), (run_dir, cfg, _) in plan.items():
         rate = 0.5 if arm == "sac" else camrl_success
         success = [min(1.0, rate + 0.01 * seed * t) for t in range(3)]

@@ -16,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 import compare  # noqa: E402
 import rliable.metrics as rl_metrics  # noqa: E402
+import run  # noqa: E402
 import tables  # noqa: E402
 
 from camrl_jax.envs.registry import TASK_SETS  # noqa: E402
@@ -257,7 +258,7 @@ def test_tables_command_line(compare_dir):
 def write_planned(out: Path, argv: list[str], data: dict) -> dict:
     """The runs `compare` plans for `argv`, written finished with the exact configurations it
     asks for and the final evaluations `data[column][seed]`; returns the plan."""
-    plan = compare._plan(compare.parse_compare_args([*argv, "--out", str(out)]), out)
+    plan = compare._plan(*compare.parse_compare_args([*argv, "--out", str(out)]), out)
     for (column, seed), (run_dir, cfg, _) in plan.items():
         write_run(run_dir, [data[column][seed]], epochs=cfg.epochs)
         document = json.loads((run_dir / "config.json").read_text())
@@ -359,10 +360,9 @@ def test_compare_distral_grid_runs_the_papers_nine_settings(tmp_path, monkeypatc
     assert compare.main([*argv, "--epochs", "2", "--out", str(tmp_path / "c")]) == 0
     assert len(commands) == 1 + 9
     assert all(cmd[cmd.index("--curriculum") + 1] == "mrcl" for cmd in commands)
-    grid = {
-        (float(c[c.index("--distral-inv-beta") + 1]), float(c[c.index("--distral-lr") + 1]))
-        for c in commands[1:]
-    }
+    configs = [run.parse_args(c[2:])[1] for c in commands]  # each command rebuilds its config
+    assert [c.algo for c in configs] == ["ac"] + ["distral"] * 9
+    grid = {(c.distral.inv_beta, c.distral.lr) for c in configs[1:]}
     assert grid == {(b, e) for b in (3e-4, 1e-3, 3e-3) for e in (2e-4, 4e-4, 8e-4)}
     header = (tmp_path / "c" / "compare.md").read_text().splitlines()
     assert any(line.startswith("| task | ac | distral-ib0.0003-lr0.0002 |") for line in header)

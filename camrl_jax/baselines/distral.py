@@ -43,7 +43,7 @@ from camrl_jax.nets import (
     sample_tanh_gaussian,
     tanh_gaussian_log_prob,
 )
-from camrl_jax.sac import stack_task_states
+from camrl_jax.sac import make_optimiser, stack_task_states
 from camrl_jax.sharding import replicate, shard_tasks
 
 Params = Any
@@ -165,7 +165,7 @@ def make_distral_functions(
         image_shape=image_shape,
         prestrided=prestrided,
     )
-    optimiser = optax.adam(distral_cfg.lr)
+    optimiser = make_optimiser(sac_cfg, lr=distral_cfg.lr)
     obs_dtype = jnp.float32 if image_shape is None else jnp.uint8
     c_ent = distral_cfg.inv_beta
     c_0 = distral_cfg.alpha * distral_cfg.inv_beta

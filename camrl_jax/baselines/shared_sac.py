@@ -45,6 +45,7 @@ from camrl_jax.agents import POLICY_FIELDS, Agent, keep_fields
 from camrl_jax.baselines.networks import SharedNetworks
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import masked_log_softmax, sample_tanh_gaussian
+from camrl_jax.sac import make_optimiser
 from camrl_jax.sharding import replicate
 
 Params = Any
@@ -99,8 +100,9 @@ def make_shared_sac_functions(
     """Build the shared agent's pure functions (module docstring). `networks` must be built for
     `num_tasks` tasks; `image_shape` set means the observations are flat uint8 frames."""
     actor, critic = networks
-    adam = optax.adam(cfg.lr)
-    net_optimiser = adam if gradient_transform is None else optax.chain(gradient_transform, adam)
+    adam = make_optimiser(cfg)  # (the temperature's; the networks' may project first)
+    projection = () if gradient_transform is None else (gradient_transform,)
+    net_optimiser = make_optimiser(cfg, before=projection)
     obs_dtype = jnp.float32 if image_shape is None else jnp.uint8
 
     def target_entropy(action_mask):

@@ -28,6 +28,7 @@ from camrl_jax.camrl.prior import load_prior
 from camrl_jax.checkpoint import rng_state, set_rng_state
 from camrl_jax.config import TrainConfig
 from camrl_jax.envs import TaskEnv
+from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, check_finite, too_many_crashes
 from camrl_jax.train import Trainer
 
 
@@ -208,18 +209,36 @@ class CAMRLTrainer(Trainer):
 
     def policy_on_task(self, policy: int, task: int) -> tuple[float, int]:
         """Mean return of task `policy`'s deterministic policy on task `task`, episodes capped
-        at `mutual_horizon` steps, acting among `task`'s valid actions. Leaves `task` mid-episode
-        (the caller restores its training episode)."""
-        c, returns, steps = self.cfg.camrl, [], 0
-        for _ in range(c.mutual_episodes):
-            obs, total = self.env.reset_task(task), 0.0
+        at `mutual_horizon` steps, acting among `task`'s valid actions; and the steps taken.
+        Leaves `task` mid-episode (the caller restores its training episode).
+
+        As in `camrl_jax.evaluate.evaluate`: a NaN or inf action, reward or observation (or
+        return) raises `NonFiniteError` naming both tasks, so `p_ij` is never silently NaN
+        ("not measured"); an episode cut short by a crashed env worker is discarded and run
+        again (RuntimeError after more than `MAX_DISCARDED_EPISODES` of them)."""
+        c, returns, steps, discarded = self.cfg.camrl, [], 0, 0
+        names = (self.task_names[task],)
+        during = f"mutual evaluation (task '{self.task_names[policy]}''s policy on it)"
+        while len(returns) < c.mutual_episodes:
+            obs, total, crashed = self.env.reset_task(task), 0.0, False
+            restarts = self.env.worker_restart_counts()[task]  # a restart in the reset is fine
             for _ in range(c.mutual_horizon):
                 action = np.asarray(self._act_det_one(self.state, policy, task, obs))
+                check_finite({"action": action}, names, during)
                 result = self.env.step_task(task, action)
+                values = {"reward": result.reward, "observation": result.next_obs}
+                check_finite(values, names, during)
                 total, obs, steps = total + float(result.reward), result.obs, steps + 1
-                if bool(result.terminated) or bool(result.truncated):
+                crashed = self.env.worker_restart_counts()[task] > restarts
+                if crashed or bool(result.terminated) or bool(result.truncated):
                     break
+            if crashed:
+                discarded += 1
+                if discarded > MAX_DISCARDED_EPISODES:
+                    raise too_many_crashes(names[0], "mutual evaluation")
+                continue
             returns.append(total)
+        check_finite({"return": np.mean(returns)}, names, during)
         return float(np.mean(returns)), steps
 
     def describe(self) -> dict:

@@ -150,6 +150,13 @@ class TaskEnv(abc.ABC):
         that never restart an env return []."""
         return []
 
+    def worker_restart_counts(self) -> np.ndarray:
+        """``[T]`` int: how many times each task's env (worker) has been restarted since the
+        env was built. Unlike `pop_worker_restarts` it consumes nothing, so an evaluation can
+        see which tasks crashed during a step (such a step ends the episode as truncated).
+        Suites that never restart an env return zeros."""
+        return np.zeros(self.num_tasks, np.int64)
+
     _closed: bool = False  # set by `close` in adapters that check it
 
     def _check_open(self) -> None:

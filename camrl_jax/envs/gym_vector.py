@@ -33,6 +33,7 @@ import contextlib
 import ctypes
 import multiprocessing
 import multiprocessing.sharedctypes
+import os
 import signal
 import sys
 import textwrap
@@ -79,6 +80,16 @@ class _CleanAsyncVectorEnv(AsyncVectorEnv):
             raise
 
 
+def _worker_of_its_own_group(*args: Any) -> None:
+    """gymnasium's `_async_worker` in a process group of its own, ignoring SIGINT: a Ctrl-C, or
+    a SIGTERM sent to the run's process group, reaches only the run's main process, which saves
+    a checkpoint (the workers' env state included) and then closes the workers itself
+    (`camrl_jax.interrupt`). A worker whose main process died exits on its pipe's EOF."""
+    os.setpgrp()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _async_worker(*args)
+
+
 def make_vector_env(
     env_fns: Sequence[Callable[[], gym.Env]],
     vector_strategy: str,
@@ -101,6 +112,7 @@ def make_vector_env(
             shared_memory=shared_memory,
             copy=copy,
             autoreset_mode=AutoresetMode.SAME_STEP,
+            worker=_worker_of_its_own_group,
         )
     envs: list[gym.Env] = []
     try:
@@ -261,6 +273,10 @@ class GymVectorTaskEnv(TaskEnv):
         reset with seed <seed>, restart <n> of this task, <k> in a row"."""
         events, self._restart_events = self._restart_events, []
         return events
+
+    def worker_restart_counts(self) -> np.ndarray:
+        """``[T]``: the restarts of each task's env so far (`TaskEnv.worker_restart_counts`)."""
+        return self._restart_counts.copy()
 
     # ------------------------------------------------------------------------------ checkpoints
 
@@ -575,7 +591,7 @@ class GymVectorTaskEnv(TaskEnv):
         ctx = multiprocessing.get_context(vec.context)
         parent_pipe, child_pipe = ctx.Pipe()
         process = ctx.Process(
-            target=vec.worker or _async_worker,
+            target=vec.worker or _worker_of_its_own_group,
             name=f"Worker<{type(vec).__name__}>-{t}",
             args=(
                 t,
