@@ -108,14 +108,19 @@ def run_plan(plan: dict) -> int:
     """Train every run of `plan` (`{(column, seed): (run_dir, cfg, run.py options)}`) that has
     not finished, one process each (a fresh JAX runtime; env workers fork cleanly): an
     unfinished run resumes from its checkpoint, one interrupted before its first is set aside
-    and started again. Returns 0, or the exit code of the first run that failed."""
+    and started again. Returns 0, or the exit code of the first run that failed. A Ctrl-C or
+    SIGTERM reaches the running run, which saves and stops (`camrl_jax.interrupt`); the plan
+    then stops with its exit code, and running it again resumes it."""
+    from camrl_jax.interrupt import StopRequest
+
     for (column, seed), (run_dir, cfg, options) in plan.items():
         if finished(run_dir, cfg.epochs):
             print(f"{column} seed {seed}: using the finished run in {run_dir} (same settings)")
             continue
         set_aside_if_unresumable(run_dir)
         cmd = [sys.executable, str(Path(__file__).parent / "run.py"), *options]
-        code = subprocess.run(cmd).returncode
+        with StopRequest():  # (the first signal is the run's to handle; a second stops here too)
+            code = subprocess.run(cmd).returncode
         if code:
             print(f"error: run {column} seed {seed} failed (exit code {code})", file=sys.stderr)
             return code
@@ -226,7 +231,7 @@ def parse_compare_args(argv=None):
     return parse(CompareOptions, argv, description=__doc__.splitlines()[0], prog="compare.py")
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> int:
     from camrl_jax.config import ConfigError
     from camrl_jax.envs import get_task_set
 
@@ -280,6 +285,20 @@ def _figures(dirs: dict, out: Path, reps: int) -> None:
         print(f"seed-group figures in {out.parent}/<column>/figures/")
     except Exception as e:  # the runs are complete; never lose them over a plot
         print(f"warning: figures not drawn ({type(e).__name__}: {e})", file=sys.stderr)
+
+
+def main(argv=None) -> int:
+    """`_main`, with a second Ctrl-C during a run as one line and the shell's exit status."""
+    from camrl_jax.interrupt import RunInterrupted
+
+    try:
+        return _main(argv)
+    except RunInterrupted as e:
+        print(
+            f"{e.signal_name}: stopped at once; every run keeps its last checkpoint",
+            file=sys.stderr,
+        )
+        return e.exit_code
 
 
 if __name__ == "__main__":

@@ -166,7 +166,7 @@ def run_time(run_dirs) -> float:
     return total
 
 
-def main(argv=None) -> int:
+def _main(argv=None) -> int:
     from camrl_jax.config import ConfigError
 
     try:
@@ -205,6 +205,20 @@ def main(argv=None) -> int:
     if args.figures:
         _figures(dirs, out / "figures", args.bootstrap_reps)
     return 0
+
+
+def main(argv=None) -> int:
+    """`_main`, with a second Ctrl-C during a run as one line and the shell's exit status."""
+    from camrl_jax.interrupt import RunInterrupted
+
+    try:
+        return _main(argv)
+    except RunInterrupted as e:
+        print(
+            f"{e.signal_name}: stopped at once; every run keeps its last checkpoint",
+            file=sys.stderr,
+        )
+        return e.exit_code
 
 
 if __name__ == "__main__":
