@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 
 import jax
@@ -26,17 +27,50 @@ def test_run_writes_the_run_directory(tmp_path):
     records = read_metrics(run_dir)
     assert [r["epoch"] for r in records] == [0, 1]
     for r in records:
-        assert r["mode"] == "parallel"
+        assert "i_mul" not in r and "transfer" not in r  # algo sac: no CAMRL trainer
         for key in ("critic_loss", "actor_loss", "alpha", "train_return", "eval_return"):
             assert len(r[key]) == 3
         assert np.isfinite(r["critic_loss"]).all()
-    assert records[-1]["env_steps"] == 16 + 2 * 8
+    assert [r["env_steps"] for r in records] == [16 + 8, 16 + 2 * 8]
     config = json.loads((run_dir / "config.json").read_text())
     assert config["task_names"] == ["fake-0", "fake-1", "fake-2"]
-    table = (run_dir / "results.md").read_text()
-    assert "fake-2" in table and "success rate" in table and "1 episode per task" in table
-    assert len((run_dir / "results.csv").read_text().splitlines()) == 1 + 3 + 1
-    assert list((run_dir / "tb").iterdir())
+    assert config["config"]["algo"] == "sac"
+    # the results tables hold the last record's evaluation (results.py: CSV to 4 decimals,
+    # Markdown to 1 for returns and 2 for success rates)
+    last, names = records[-1], ["fake-0", "fake-1", "fake-2"]
+    returns, success = np.array(last["eval_return"]), np.array(last["eval_success"])
+    assert np.isfinite(returns).all() and np.isfinite(success).all()
+    with open(run_dir / "results.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["task", "mean_return", "success_rate"]
+    assert [row[0] for row in rows[1:]] == [*names, "mean"]
+    table = np.array([[float(x) for x in row[1:]] for row in rows[1:]])
+    expected = np.column_stack([[*returns, returns.mean()], [*success, success.mean()]])
+    np.testing.assert_allclose(table, expected, rtol=0, atol=5e-5)
+    markdown = (run_dir / "results.md").read_text()
+    assert markdown.startswith(f"# Results after epoch 2 ({last['env_steps']} env steps per task)")
+    assert "1 episode per task" in markdown and "| task | mean return | success rate |" in markdown
+    cells = {}
+    for line in markdown.splitlines():
+        parts = [p.strip() for p in line.strip("|").split("|")]
+        if line.startswith("| ") and parts[0] in (*names, "**mean**"):
+            cells[parts[0]] = (float(parts[1]), float(parts[2]))
+    assert list(cells) == [*names, "**mean**"]
+    md = np.array(list(cells.values()))
+    np.testing.assert_allclose(md[:, 0], expected[:, 0], rtol=0, atol=0.05 + 1e-9)
+    np.testing.assert_allclose(md[:, 1], expected[:, 1], rtol=0, atol=0.005 + 1e-9)
+    # TensorBoard: scalars at step env_steps, as float32 (logging.py)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run_dir / "tb"))
+    events.Reload()
+    for tag, values in (
+        ("critic_loss/fake-2", [r["critic_loss"][2] for r in records]),
+        ("eval_return/mean", [np.mean(r["eval_return"]) for r in records]),
+    ):
+        scalars = events.Scalars(tag)
+        assert [e.step for e in scalars] == [r["env_steps"] for r in records]
+        np.testing.assert_allclose([e.value for e in scalars], values, rtol=1e-6)
 
 
 def test_finished_run_directory_is_resumed_not_overwritten(tmp_path):
@@ -78,8 +112,10 @@ def test_same_seed_gives_identical_parameters():
 
 
 def test_nan_reward_stops_the_run_naming_task_and_keeps_metrics(tmp_path):
-    cfg = tiny_train_config(out=str(tmp_path / "run"), epochs=3, ckpt_every=1)
-    with pytest.raises(NonFiniteError, match=r"non-finite reward in task 'fake-1'"):
+    # eval_every=2: no evaluation after epoch 0 (its steps would be the first NaN ones, and an
+    # evaluation's NaN stops the run too, tests/test_evaluate.py); epoch 1's first step is
+    cfg = tiny_train_config(out=str(tmp_path / "run"), epochs=3, ckpt_every=1, eval_every=2)
+    with pytest.raises(NonFiniteError, match=r"non-finite reward in task 'fake-1' after"):
         train(cfg, env=FakeTaskEnv(nan_after=16 + 8))
     records = read_metrics(tmp_path / "run")
     assert [r["epoch"] for r in records] == [0]
