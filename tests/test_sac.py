@@ -231,3 +231,16 @@ def test_tanh_gaussian_log_prob_matches_change_of_variables():
     expected = jnp.sum(gauss - jnp.log(1 - action**2), axis=-1)
     np.testing.assert_allclose(log_prob, expected, rtol=1e-4, atol=1e-4)
     assert action.shape == (2, 2) and jnp.all(jnp.abs(action) < 1)
+
+
+def test_polyak_moves_the_target_a_fraction_tau_toward_the_new_critic():
+    """`Qbar <- tau Q' + (1 - tau) Qbar` (SPEC section 1), with `Q'` the critic after this
+    update: the argument order of `optax.incremental_update` swapped gives another value."""
+    tau = 0.25
+    sac = make_sac(SACConfig(hidden=(16,), batch_size=B, tau=tau), OBS, ACT)
+    state = sac.init(jax.random.key(0))
+    target = jax.tree.map(lambda x: x + 1.0, state.target_critic_params)  # apart from Q
+    state = state.replace(target_critic_params=target)
+    new, _ = sac.update(state, task(random_batch(jax.random.key(1)), 0), jax.random.key(2))
+    expected = jax.tree.map(lambda q, qbar: tau * q + (1 - tau) * qbar, new.critic_params, target)
+    chex.assert_trees_all_close(new.target_critic_params, expected, rtol=1e-6, atol=1e-6)
