@@ -258,3 +258,14 @@ def test_make_maps_booleans_and_forwards_args():
     kappa = make_dry_run("KAPPA=0.5", "NET=metaworld", "OMEGA_THROUGH_ADAM=1").stdout
     assert "--camrl.kappa 0.5" in kappa and "--net metaworld" in kappa
     assert "--camrl.omega-through-adam" in kappa
+
+
+def test_a_missing_optional_dependency_is_one_line_with_exit_code_2(capsys, tmp_path):
+    import importlib.util
+
+    if importlib.util.find_spec("ale_py") is not None:
+        pytest.skip("the Atari extra is installed here")
+    code = run.main(["--tasks", "atari10", "--out", str(tmp_path / "r"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert "atari10" in err[0] and "pip install -e '.[atari]'" in err[0]
