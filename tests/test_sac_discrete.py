@@ -150,15 +150,20 @@ def test_conv_torso_on_atari_frames():
     same = ConvTorso((54, 40, 3), prestrided=True).apply(params, compact.reshape(2, -1))
     np.testing.assert_allclose(same, features, rtol=1e-5, atol=1e-6)
 
-    # a full update through the torso, on the smallest frame both convolutions accept (27x52)
+
+@pytest.mark.jitted
+def test_a_discrete_update_trains_the_conv_torso():
+    """A full update through the torso, on the smallest frame both convolutions accept (27x52);
+    jitted as one computation (op by op, its few hundred primitives compile one at a time)."""
     small = (27, 52, 3)
     frames = jax.random.randint(jax.random.key(2), (2, 27 * 52 * 3), 0, 256).astype(jnp.uint8)
     sac = make_sac(
         SACConfig(hidden=(8,), batch_size=2), frames.shape[1], 18, discrete=True, image_shape=small
     )
-    state = sac.init(jax.random.key(3))
     batch = rb.Transition(frames, jnp.array([0, 17]), jnp.ones(2), frames, jnp.zeros(2))
-    new, metrics = sac.update(state, batch, jax.random.key(4))
+    with jax.disable_jit(False):
+        state = jax.jit(sac.init)(jax.random.key(3))
+        new, metrics = jax.jit(sac.update)(state, batch, jax.random.key(4))
     assert all(np.isfinite(v) for v in jax.tree.leaves(metrics))
     conv = lambda s: s.critic_params["params"]["VmapQNetwork_0"]["ConvTorso_0"]["BlockConv_0"]
     pairs = zip(jax.tree.leaves(conv(state)), jax.tree.leaves(conv(new)))
