@@ -6,8 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from conftest import FakeTaskEnv, tiny_train_config
+from conftest import FakeTaskEnv, task, tiny_train_config
 
+from camrl_jax.camrl.indicator import choose_mode
 from camrl_jax.camrl.trainer import CAMRLTrainer
 from camrl_jax.config import CAMRLConfig, preset
 from camrl_jax.train import train
@@ -60,37 +61,78 @@ def test_single_task_transitions_chain_obs_to_next_obs():
     np.testing.assert_allclose(trainer.obs[1], batch.next_obs[-1])
 
 
-def test_end_to_end_records_modes_order_terms_and_a_feasible_b(tmp_path):
-    cfg = camrl_config(always_curriculum=True).replace(out=str(tmp_path / "run"), epochs=2)
-    run_dir = train(cfg, env=FakeTaskEnv())
+def deterministic_return(trainer, env, policy, target):
+    """Task `policy`'s deterministic policy on task `target` of the fake `env` for one episode
+    from its start state, stepped here by hand: what mutual evaluation records as `p_ij`."""
+    params = task(trainer.state.actor_params, policy)
+    mask = trainer.state.action_mask[target]
+    obs, total = env.reset_task(target), 0.0
+    for step in range(env.max_episode_steps):
+        action = np.asarray(trainer.sac.act_deterministic(params, obs, mask))
+        result = env.step_task(target, action)
+        total, obs = total + float(result.reward), result.obs
+        assert bool(result.truncated) == (step == env.max_episode_steps - 1)
+    return total
+
+
+def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path):
+    """Three epochs, seed 0: the warm-up epoch, then the mode drawn from `u < I_mul` (SPEC
+    sections 2, 3): seed 0's first two draws give a parallel and then a curriculum epoch."""
+    cfg = camrl_config().replace(out=str(tmp_path / "run"), epochs=3)
+    trainer = CAMRLTrainer(cfg, env=FakeTaskEnv())
+    try:
+        run_dir = trainer.run(tmp_path / "run")
+    finally:
+        trainer.close()
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["mode"] for r in records] == ["parallel", "curriculum"]
+    # the mode: no draw in the warm-up epoch, then one draw u per epoch from the mode RNG
+    draws = np.random.default_rng([cfg.seed, 1])
+    expected = ["parallel"] + [
+        "curriculum" if choose_mode(r["i_mul"], draws.uniform()) else "parallel"
+        for r in records[1:]
+    ]
+    assert [r["mode"] for r in records] == expected == ["parallel", "parallel", "curriculum"]
+    # I_mul = mean of its terms; term (i) = exp(-n / a); at epoch 0 the histories are empty,
+    # so z = 0 (term (ii) = 1) and no task has a return (term (iii) = 0)
+    a, b = cfg.camrl.a, cfg.camrl.b
+    for n, r in enumerate(records):
+        assert r["i_mul"] == pytest.approx(np.mean(r["i_mul_terms"]), rel=1e-6)
+        assert r["i_mul_terms"][0] == pytest.approx(np.exp(-n / a), rel=1e-6)
+        assert r["i_mul_terms"][2] == 0.0  # T = 3 <= 5 tasks at c = 2 (indicator.py)
+    assert records[0]["i_mul_terms"] == [1.0, 1.0, 0.0]
+    assert records[0]["i_mul"] == pytest.approx(2 / 3)
+    # term (ii) at epoch 1: one value per task (z = 0); at epoch 2: epoch 1's policy losses
+    # z-scored against epochs 0 and 1 (population std, SPEC section 3)
+    assert records[1]["i_mul_terms"][1] == pytest.approx(1.0, abs=1e-6)
+    losses = np.array([records[0]["actor_loss"], records[1]["actor_loss"]])
+    z = (losses[1] - losses.mean(0)) / (losses.std(0) + 1e-5)
+    assert records[2]["i_mul_terms"][1] == pytest.approx(np.exp(-b * z.mean()), abs=1e-4)
     for r in records:
-        assert r["i_mul"] >= 0.0 and len(r["i_mul_terms"]) == 3
-        assert len(r["mutual_pairs"]) == 3 and r["mutual_eval_steps"] > 0
+        assert len(r["mutual_pairs"]) == 3
+        assert r["mutual_eval_steps"] == 3 * 2 * 6  # every episode ran to its time limit
+    # B after the curriculum epoch: unit diagonal, a non-zero feasible off-diagonal part
     last = records[-1]
     B = np.array(last["transfer"])
     np.testing.assert_array_equal(np.diag(B), 1.0)
     off = B - np.eye(3)
     assert not np.allclose(off, 0.0)
     assert (off >= -1e-7).all() and (off.sum(axis=1) <= cfg.camrl.radius + 1e-6).all()
+    assert sorted(last["order"]) == [0, 1, 2]
     for position in last["positions"]:
         assert len(position["terms"]) == 6 and len(position["lambdas"]) == 6
         assert len(position["gaps"]) == cfg.camrl.fw_iters
         assert len(position["candidates"]) == 3
+    # mutual evaluation of the last epoch, with the final parameters: p_ij = the return of
+    # policy i's episode on task j, replayed here on a fresh fake env
     performance = np.array(last["performance"], dtype=float)
-    assert np.isfinite(performance).sum() >= 2
-
-
-def test_mode_follows_the_indicator_draw():
-    trainer = CAMRLTrainer(camrl_config(), env=FakeTaskEnv())
-    trainer.prefill()
-    trainer.train_epoch(0)  # warm-up: always parallel
-    draws = np.random.default_rng([0, 1])  # the trainer's mode RNG, same seed
-    for epoch in (1,):
-        u = draws.uniform()
-        record = trainer.train_epoch(epoch)
-        assert record["mode"] == ("curriculum" if u < record["i_mul"] else "parallel")
+    env = FakeTaskEnv()
+    for i, j in last["mutual_pairs"]:
+        for policy, target in ((i, j), (j, i)):
+            by_hand = deterministic_return(trainer, env, policy, target)
+            assert performance[policy, target] == pytest.approx(by_hand, rel=1e-5)
+            # its own policy does differently on that task: the policy index matters
+            own = deterministic_return(trainer, env, target, target)
+            assert own != pytest.approx(by_hand, rel=1e-5)
 
 
 def test_presets_and_their_errors():
