@@ -511,11 +511,7 @@ class Trainer:
                     if "eval_return" in record:
                         write_results(run_dir, self.task_names, record)
                 self.epoch, self.wall_time = epoch + 1, elapsed
-                due = epoch == 0 or (  # the first epoch is never lost
-                    (epoch + 1) % cfg.ckpt_every == 0
-                    if cfg.ckpt_every
-                    else (time.perf_counter() - last_save >= CKPT_SECONDS)
-                )
+                due = checkpoint_due(epoch, cfg.ckpt_every, time.perf_counter() - last_save)
                 stopping = stop.signum is not None and not last
                 if due or last or stopping:
                     checkpointer.save(self.epoch, self.checkpoint_arrays(), self.checkpoint_host())
@@ -701,3 +697,12 @@ def check_epochs_after(run_dir: Path, done: int, epochs: int) -> None:
             f"the checkpoint in {run_dir} is after epoch {done}; epochs={epochs} would drop "
             f"epochs already trained: choose epochs >= {done}"
         )
+
+
+def checkpoint_due(epoch: int, ckpt_every: int, since_save: float) -> bool:
+    """Whether the run checkpoints after `epoch` (0-based; the last one always does): after the
+    first epoch, so that none is lost; then every `ckpt_every` epochs, or with `ckpt_every=0`
+    after the first epoch ending `CKPT_SECONDS` or more after the last save (`since_save`)."""
+    if epoch == 0:
+        return True
+    return (epoch + 1) % ckpt_every == 0 if ckpt_every else since_save >= CKPT_SECONDS

@@ -158,3 +158,14 @@ def test_smoke_on_metaworld_subset(tmp_path):
     assert len(record["eval_return"]) == 1 and record["eval_success"][0] in (0.0, 1.0)
     assert np.isfinite(record["eval_return"][0])
     assert "reach-v3" in (run_dir / "results.md").read_text()
+
+
+def test_checkpoint_cadence():
+    """After the first epoch; then every `ckpt_every` epochs, or (0) once `CKPT_SECONDS` have
+    passed since the last save (the last epoch always saves, in `Trainer._train`)."""
+    from camrl_jax.train import CKPT_SECONDS, checkpoint_due
+
+    assert checkpoint_due(0, 0, 0.0) and checkpoint_due(0, 5, 0.0)
+    assert [e for e in range(12) if checkpoint_due(e, 5, 0.0)] == [0, 4, 9]
+    assert not checkpoint_due(3, 0, CKPT_SECONDS - 1e-3) and checkpoint_due(3, 0, CKPT_SECONDS)
+    assert CKPT_SECONDS == 600.0  # about every 10 minutes (README)
