@@ -46,8 +46,8 @@ def parse(
     """`(options, config)` from `argv`: `options_type`'s fields and every `TrainConfig` field as
     flags, the config's defaults being `defaults` (default `TrainConfig()`) changed by
     `--preset`, `--net` (where `options_type` has them) and a resumable `--out` (module
-    docstring). A bad preset or stored config raises ConfigError; tyro reports a bad flag
-    itself (exit 2)."""
+    docstring). A bad preset, stored config or flag raises ConfigError in one line (tyro's own
+    report of a bad flag condensed: `_one_line`)."""
     early = _early_options(options_type, argv)
     base = defaults or TrainConfig()
     stored = stored_run_config(early.out) if early.out else None

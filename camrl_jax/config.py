@@ -215,14 +215,6 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
         raise ConfigError(
             f"invalid devices={cfg.devices!r}; it must be 0 (all) or a positive integer"
         )
-    num_tasks = len(get_task_set(cfg.tasks).tasks) if suite else 0
-    if cfg.devices and num_tasks and num_tasks % cfg.devices:
-        divisors = [str(k) for k in range(1, num_tasks + 1) if num_tasks % k == 0]
-        raise ConfigError(
-            f"devices={cfg.devices} does not divide the {num_tasks} tasks of {cfg.tasks!r} (a "
-            f"task lives on one device); valid choices: {', '.join(divisors)} (or 0 = the "
-            "largest available)"
-        )
     s = cfg.sac
     for name in ("lr", "tau", "batch_size", "target_entropy_scale"):
         _positive(f"sac.{name}", getattr(s, name))

@@ -662,6 +662,8 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
     if distributed.process().count > 1 and not cfg.out:
         raise ConfigError("a multi-process run needs OUT: every process writes the same run")
     run_dir = check_run_dir(run_dir_for(validate(cfg, tuple(TASK_SETS))))
+    if env is None:  # the envs will be built from cfg.tasks: refuse a device count before
+        check_devices_divide(cfg.devices, len(get_task_set(cfg.tasks).tasks), cfg.tasks)
     capacity = saved_replay_capacity(cfg, run_dir) if has_checkpoint(run_dir) else None
     if distributed.is_main():
         claim_run_dir(run_dir)
@@ -706,3 +708,14 @@ def checkpoint_due(epoch: int, ckpt_every: int, since_save: float) -> bool:
     if epoch == 0:
         return True
     return (epoch + 1) % ckpt_every == 0 if ckpt_every else since_save >= CKPT_SECONDS
+
+
+def check_devices_divide(devices: int, num_tasks: int, tasks: str) -> None:
+    """ConfigError unless `devices` (0: any) divides the task count, checked before any env is
+    built (`sharding.task_mesh` checks it again with the devices there are)."""
+    if devices and num_tasks % devices:
+        divisors = ", ".join(str(k) for k in range(1, num_tasks + 1) if num_tasks % k == 0)
+        raise ConfigError(
+            f"devices={devices} does not divide the {num_tasks} tasks of {tasks!r} (a task lives "
+            f"on one device); valid choices: {divisors} (or 0 = the largest available)"
+        )

@@ -19,13 +19,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_first_signal_is_a_request_and_the_second_stops_at_once():
+    before = signal.getsignal(signal.SIGINT)
     with StopRequest() as stop:
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.signum == signal.SIGTERM  # noted, nothing raised
         with pytest.raises(RunInterrupted) as exc:
             os.kill(os.getpid(), signal.SIGINT)
     assert not exc.value.saved and exc.value.exit_code == 130
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert signal.getsignal(signal.SIGINT) is before  # the handlers are restored
 
 
 def records(run_dir: Path) -> list[dict]:
