@@ -24,7 +24,6 @@ def pytest_generate_tests(metafunc):
     """Every `pure` test (not `jitted`) in its `JIT_VARIANTS`, see the module docstring."""
     definition = metafunc.definition
     if definition.get_closest_marker("pure") and not definition.get_closest_marker("jitted"):
-        metafunc.fixturenames.insert(0, "jit_variant")
         metafunc.parametrize("jit_variant", JIT_VARIANTS, indirect=True)
 
 
@@ -41,11 +40,17 @@ def pytest_collection_modifyitems(items):
     items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
 def jit_variant(request):
-    """Runs the test op by op (`eager`) or jitted (`jit`)."""
-    with jax.disable_jit(request.param == "eager"):
-        yield request.param
+    """Runs a `pure` test op by op (`eager`) or jitted (`jit`), any other test as it is. Autouse,
+    so that it is in every test's fixture closure: pytest never sets up a fixture that only
+    `pytest_generate_tests` names, and every `[jit]` variant then ran op by op too."""
+    variant = getattr(request, "param", None)
+    if variant is None:
+        yield None
+        return
+    with jax.disable_jit(variant == "eager"):
+        yield variant
 
 
 def task(tree, t):

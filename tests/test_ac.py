@@ -24,6 +24,10 @@ CFG = ACConfig(entropy_coef=0.05, max_grad_norm=0.5)
 MASKS = np.array([[1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 0, 0]], bool)
 
 
+# jitted (op by op in a pure test's `[eager]` variant), the discount static
+targets_of = jax.jit(n_step_targets, static_argnums=4)
+
+
 def build(discrete, cfg=CFG, sac_cfg=SAC_CFG):
     return make_ac(cfg, sac_cfg, OBS, DISC_ACT if discrete else CONT_ACT, discrete=discrete)
 
@@ -87,7 +91,7 @@ def test_n_step_targets_match_a_python_loop(case):
     done, terminal, gamma = (np.asarray(x, np.float32) for x in ROLLOUT_CASES[case])
     rng = np.random.default_rng(len(case))
     reward, next_value = rng.normal(size=(2, len(done))).astype(np.float32)
-    got = n_step_targets(reward, terminal, done, next_value, float(gamma))
+    got = targets_of(reward, terminal, done, next_value, float(gamma))
     expected = reference_targets(reward, terminal, done, next_value, float(gamma))
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-6)
     if case == "gamma_zero":
@@ -98,20 +102,22 @@ def test_n_step_targets_match_a_python_loop(case):
         np.testing.assert_allclose(got[0], closed, rtol=1e-5)
 
 
+@pytest.mark.pure
 def test_n_step_targets_on_random_rollouts_and_by_hand():
     for seed in range(4):
         r = random_rollout(seed, discrete=True, lead=())
         next_value = np.random.default_rng(100 + seed).normal(size=N).astype(np.float32)
-        got = n_step_targets(r.reward, r.terminal, r.done, next_value, 0.97)
+        got = targets_of(r.reward, r.terminal, r.done, next_value, 0.97)
         args = (np.asarray(x) for x in (r.reward, r.terminal, r.done, next_value))
         np.testing.assert_allclose(got, reference_targets(*args, 0.97), rtol=1e-5, atol=1e-6)
     # r = 1 each step, V(s'_2) = 10, gamma 0.5: R_2 = 6, R_1 = 1 + 3, R_0 = 1 + 2
     zeros = jnp.zeros(3)
-    got = n_step_targets(jnp.ones(3), zeros, zeros, jnp.array([7.0, 7.0, 10.0]), 0.5)
+    got = targets_of(jnp.ones(3), zeros, zeros, jnp.array([7.0, 7.0, 10.0]), 0.5)
     np.testing.assert_allclose(got, [3.0, 4.0, 6.0], rtol=1e-6)
 
 
 # --- the loss ----------------------------------------------------------------------------------
+@pytest.mark.pure
 @pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
 def test_loss_and_advantages_match_the_formula_from_the_networks(discrete):
     """`-mean(log pi(a|s) A) - c_H mean(H) + c_V mean((R - V(s))^2)`, `A = R - V(s)`."""
@@ -162,6 +168,7 @@ def test_loss_and_advantages_match_the_formula_from_the_networks(discrete):
     chex.assert_trees_all_close(update_metrics, reference, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.pure
 def test_gradients_stop_at_the_targets_and_at_the_advantage_in_the_policy_term():
     """Critic gradient = that of `c_V mean((R - V(s))^2)` with `R` constant; actor gradient =
     that of `-mean(log pi(a|s) A) - c_H mean(H)` with `A` constant (continuous case)."""
@@ -170,7 +177,7 @@ def test_gradients_stop_at_the_targets_and_at_the_advantage_in_the_policy_term()
     critic = ValueNetwork(SAC_CFG.hidden)
     state = task(ac.init(jax.random.key(0), T), 0)
     r = task(random_rollout(3, False), 0)
-    targets, advantage = ac.targets_and_advantages(state.critic_params, r)
+    targets, advantage = jax.jit(ac.targets_and_advantages)(state.critic_params, r)
 
     def value_loss(critic_params):
         return CFG.value_coef * jnp.mean((targets - critic.apply(critic_params, r.obs)) ** 2)
@@ -182,9 +189,8 @@ def test_gradients_stop_at_the_targets_and_at_the_advantage_in_the_policy_term()
         entropy = jnp.sum(log_std + 0.5 * math.log(2 * math.pi * math.e), axis=-1)
         return -jnp.mean(log_prob * advantage) - CFG.entropy_coef * jnp.mean(entropy)
 
-    grads = jax.grad(lambda a, c: ac.loss(a, c, state.action_mask, r)[0], argnums=(0, 1))(
-        state.actor_params, state.critic_params
-    )
+    loss = lambda a, c: ac.loss(a, c, state.action_mask, r)[0]
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(state.actor_params, state.critic_params)
     expected = (
         jax.grad(policy_loss)(state.actor_params),
         jax.grad(value_loss)(state.critic_params),

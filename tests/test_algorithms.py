@@ -1,4 +1,5 @@
-"""Every `ALGO` through the same trainer: a short run, its records, and an exact resume.
+"""Every `ALGO` through the same trainer: a short run, its records, an exact resume, and the
+trainer's first update against the agent's own.
 
 These drive the real trainer loops, so they run jitted even under `JAX_DISABLE_JIT=1` (as
 `test_resume.py` does); the algorithms' pure functions have their own tests, jit off and on.
@@ -6,19 +7,32 @@ These drive the real trainer loops, so they run jitted even under `JAX_DISABLE_J
 
 from __future__ import annotations
 
+import functools
 import json
 
 import jax
 import numpy as np
 import pytest
 from conftest import FakeTaskEnv, tiny_train_config
+from jax.experimental.compilation_cache import compilation_cache
 
+from camrl_jax.baselines.networks import make_task_conditioned_networks
+from camrl_jax.baselines.shared_sac import make_shared_sac
+from camrl_jax.baselines.softmodule import make_softmodule_networks
+from camrl_jax.baselines.yolor import make_yolor_networks
 from camrl_jax.checkpoint import Checkpointer
 from camrl_jax.config import ALGOS, ACConfig, ConfigError, validate
 from camrl_jax.train import WALL_CLOCK_FIELDS, make_trainer, train
 
 BASELINES = tuple(a for a in ALGOS if a not in ("camrl", "sac"))
-RESUMED = ("ac", "pcgrad", "distral")  # their short runs are in the resume test
+# The shared networks of each shared-network baseline, `(act_dim, T, hidden, log_std_range)`:
+# their agents are built here by hand, not by `make_agent`.
+SHARED_NETWORKS = {
+    "mtsac": make_task_conditioned_networks,
+    "mhsac": functools.partial(make_task_conditioned_networks, heads=True),
+    "softmodule": make_softmodule_networks,
+    "yolor": make_yolor_networks,
+}
 
 
 def read_metrics(run_dir):
@@ -36,25 +50,39 @@ def jitted():
         yield
 
 
-@pytest.mark.parametrize("algo", [a for a in BASELINES if a not in RESUMED])
-def test_every_baseline_trains_evaluates_and_logs_per_task_metrics(tmp_path, algo):
-    run_dir = train(tiny(algo, out=str(tmp_path / algo)), env=FakeTaskEnv())
-    (record,) = read_metrics(run_dir)
-    assert record["mode"] == "parallel"
-    assert record["env_steps"] == (0 if algo == "ac" else 16) + 8
-    for key in ("critic_loss", "actor_loss", "train_return", "eval_return"):
-        assert len(record[key]) == 3 and np.isfinite(record[key]).all(), key
-    config = json.loads((run_dir / "config.json").read_text())
-    assert config["config"]["algo"] == algo
+@pytest.fixture(scope="module", autouse=True)
+def compile_each_program_once(tmp_path_factory):
+    """A persistent compilation cache for this module, unless one is set (`make test` sets one
+    for the whole session): a run, its resume, a fresh trainer and the agent's update called
+    directly compile the same programs (new closures each time, so the in-memory caches miss),
+    and compiling them (the update step above all: about 30 s for Soft Modularization on a
+    loaded 2-core machine) is most of each run."""
+    if jax.config.jax_compilation_cache_dir:
+        yield
+        return
+    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_entry_size_bytes")
+    saved = {name: getattr(jax.config, name) for name in names}
+    compilation_cache.set_cache_dir(str(tmp_path_factory.mktemp("compilation_cache")))
+    compilation_cache.reset_cache()
+    yield
+    for name, value in saved.items():
+        jax.config.update(name, value)
+    compilation_cache.reset_cache()
 
 
-@pytest.mark.parametrize("algo", RESUMED)
+@pytest.mark.parametrize("algo", BASELINES)
 def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
-    """Two epochs in one go against one epoch, a new process-like trainer, one more epoch."""
+    """Two epochs in one go (their records: per-task metrics, env steps) against one epoch, a
+    new process-like trainer, one more epoch; then, for the shared-network baselines, a fresh
+    trainer's first update against the agent's (`assert_first_update_is_the_agents`)."""
     full = train(tiny(algo, epochs=2, out=str(tmp_path / "full")), env=FakeTaskEnv())
-    for record in read_metrics(full):
+    for epoch, record in enumerate(read_metrics(full)):
+        assert record["mode"] == "parallel"
+        assert record["env_steps"] == (0 if algo == "ac" else 16) + 8 * (epoch + 1)
         for key in ("critic_loss", "actor_loss", "train_return", "eval_return"):
             assert len(record[key]) == 3 and np.isfinite(record[key]).all(), key
+    config = json.loads((full / "config.json").read_text())
+    assert config["config"]["algo"] == algo
     cut = tmp_path / "cut"
     train(tiny(algo, epochs=1, out=str(cut)), env=FakeTaskEnv())
     train(tiny(algo, epochs=2, out=str(cut)), env=FakeTaskEnv())
@@ -62,12 +90,45 @@ def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
         {k: v for k, v in r.items() if k not in WALL_CLOCK_FIELDS} for r in records
     ]
     assert strip(read_metrics(cut)) == strip(read_metrics(full))
-    like = make_trainer(tiny(algo, epochs=2), FakeTaskEnv()).checkpoint_arrays()
+    trainer = make_trainer(tiny(algo, epochs=2), FakeTaskEnv())
+    like = trainer.checkpoint_arrays()
     with Checkpointer(full) as a, Checkpointer(cut) as b:
         left, right = a.restore(None, like)[0], b.restore(None, like)[0]
     assert jax.tree.structure(left) == jax.tree.structure(like)
     for x, y in zip(jax.tree.leaves(left), jax.tree.leaves(right)):
         np.testing.assert_array_equal(host(x), host(y))
+    if algo in SHARED_NETWORKS:
+        cfg, env = trainer.cfg, trainer.env
+        log_std_range = (cfg.sac.log_std_min, cfg.sac.log_std_max)
+        networks = SHARED_NETWORKS[algo](env.act_dim, 3, cfg.sac.hidden, log_std_range)
+        agent = make_shared_sac(cfg.sac, env.obs_dim, env.act_dim, 3, networks)
+        assert_first_update_is_the_agents(trainer, agent)
+
+
+def assert_first_update_is_the_agents(trainer, agent) -> None:
+    """The trainer's first update call (after the prefill and the first chunk's insert) equals,
+    bitwise, `agent.make_update(batch_size, update_every * updates_per_step)` called directly
+    on the trainer's initial state and that buffer with the key its seed gives:
+    `fold_in(split(key(seed), 3)[2], 0)` (init, acting and update keys; update call 0)."""
+    cfg = trainer.cfg
+    initial = trainer.state  # with `overlap` (the default) the update does not donate it
+    shape = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)
+    own = jax.eval_shape(functools.partial(agent.init, num_tasks=3), jax.random.key(0))
+    assert shape(initial) == shape(own)  # the trainer built this agent's networks
+    assert cfg.overlap and trainer.update_calls == 0
+    trainer.prefill()
+    trainer.train_chunk()
+    trainer.fetch_updates()
+    assert trainer.update_calls == 1
+    np.testing.assert_array_equal(trainer.replay.size, [cfg.prefill + cfg.update_every] * 3)
+    key = jax.random.fold_in(jax.random.split(jax.random.key(cfg.seed), 3)[2], 0)
+    update = agent.make_update(cfg.sac.batch_size, cfg.update_every * cfg.updates_per_step)
+    expected, _ = jax.jit(update)(initial, trainer.replay, key)
+    assert int(expected.steps) == 4  # update_every=4 steps, one per env step
+    leaves = jax.tree_util.tree_leaves_with_path(trainer.state)
+    assert jax.tree.structure(trainer.state) == jax.tree.structure(expected)
+    for (path, x), y in zip(leaves, jax.tree.leaves(expected)):
+        np.testing.assert_array_equal(host(x), host(y), err_msg=jax.tree_util.keystr(path))
 
 
 def host(leaf):

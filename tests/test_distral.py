@@ -134,18 +134,18 @@ def test_discrete_losses_on_a_hand_computed_example():
     reward, terminal = np.array([1.0, -0.5]), np.array([0.0, 1.0])
     args = (logits, logits_0, q_next, q_now, q_taken, reward, terminal, mask)
     expected = numpy_discrete_losses(*args)
-    got = pure_discrete_losses(*(jnp.asarray(x, jnp.float32) for x in args))
+    got = jax.jit(pure_discrete_losses)(*(jnp.asarray(x, jnp.float32) for x in args))
     for name, value in expected.items():
         np.testing.assert_allclose(got[name], value, rtol=1e-5, atol=1e-6, err_msg=name)
     # spot check by hand: state 1, s': pi = softmax(0, 1), pi_0 = softmax(1, -1), min Q = (0, 3)
     p, p0 = np.exp([0, 1]) / np.exp([0, 1]).sum(), np.exp([1, -1]) / np.exp([1, -1]).sum()
     v1 = np.sum(p * (np.array([0.0, 3.0]) + C_0 * np.log(p0) - C_ENT * np.log(p)))
-    value = regularised_value(
-        discrete_terms(logits[1], logits_0[1], jnp.min(q_next, 0), mask), C_0, C_ENT
-    )
+    value_of = lambda *x: regularised_value(discrete_terms(*x), C_0, C_ENT)
+    value = jax.jit(value_of)(logits[1], logits_0[1], jnp.min(q_next, 0), mask)
     np.testing.assert_allclose(value[1], v1, rtol=1e-5)
 
 
+@pytest.mark.pure
 def test_discrete_update_matches_the_formulas_on_network_outputs():
     """`task_update`'s metrics and pi_0's distillation loss equal the numpy formulas applied to
     the networks' outputs (the actor loss after this step's critic update)."""
@@ -174,14 +174,14 @@ def test_discrete_update_matches_the_formulas_on_network_outputs():
         np.testing.assert_allclose(metrics["q_mean"][t], jnp.mean(q_taken), rtol=1e-5)
 
 
+@pytest.mark.pure
 def test_tanh_gaussian_log_prob_of_a_given_action():
     mean = jnp.array([[0.3, -0.5], [1.0, 0.0]])
     log_std = jnp.array([[-0.2, 0.1], [-1.0, 0.5]])
-    action, log_prob = sample_tanh_gaussian(mean, log_std, jax.random.key(0))
-    np.testing.assert_allclose(
-        tanh_gaussian_log_prob(mean, log_std, action), log_prob, rtol=1e-4, atol=1e-4
-    )
-    on_bounds = tanh_gaussian_log_prob(mean, log_std, jnp.array([[1.0, -1.0], [1.0, 0.2]]))
+    action, log_prob = jax.jit(sample_tanh_gaussian)(mean, log_std, jax.random.key(0))
+    log_prob_of = jax.jit(tanh_gaussian_log_prob)
+    np.testing.assert_allclose(log_prob_of(mean, log_std, action), log_prob, rtol=1e-4, atol=1e-4)
+    on_bounds = log_prob_of(mean, log_std, jnp.array([[1.0, -1.0], [1.0, 0.2]]))
     assert np.isfinite(on_bounds).all()
 
 
@@ -192,6 +192,7 @@ def continuous_log_density(mean, log_std, action):
     return jnp.sum(gauss - jnp.log(1 - action**2), axis=-1)
 
 
+@pytest.mark.pure
 def test_continuous_losses_match_a_formula_from_the_networks():
     """Tanh-Gaussian: one reparameterised sample per state, the density of a squashed action
     written out (Gaussian at `atanh(a)` minus `log(1 - a^2)`); the actor loss after this step's
@@ -231,6 +232,7 @@ def test_continuous_losses_match_a_formula_from_the_networks():
         np.testing.assert_allclose(metrics["entropy"][t], -jnp.mean(log_pi), rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.pure
 def test_vmapped_task_update_equals_loop_and_pi0_learns_from_distillation_only():
     """The per-task part of `update` is each task's `task_update` alone (pi_0 given); pi_0's new
     parameters are one Adam step on the gradient of the distillation loss and nothing else.
@@ -258,7 +260,7 @@ def test_vmapped_task_update_equals_loop_and_pi0_learns_from_distillation_only()
 
     targets = jnp.stack(targets)
     loss = lambda p: distral.distillation_losses(p, batch.obs, targets, state.tasks.action_mask)
-    (mean_loss, per_task), grads = jax.value_and_grad(loss, has_aux=True)(pi0)
+    (mean_loss, per_task), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(pi0)
     np.testing.assert_allclose(metrics["distill_loss"], per_task, rtol=1e-5)
     np.testing.assert_allclose(mean_loss, jnp.mean(per_task), rtol=1e-6)
     assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(grads))

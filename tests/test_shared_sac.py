@@ -14,7 +14,11 @@ from conftest import TINY_SAC
 from camrl_jax import replay as rb
 from camrl_jax.baselines.networks import make_task_conditioned_networks
 from camrl_jax.baselines.pcgrad import pcgrad
-from camrl_jax.baselines.shared_sac import make_shared_sac, make_shared_sac_functions
+from camrl_jax.baselines.shared_sac import (
+    SharedSACState,
+    make_shared_sac,
+    make_shared_sac_functions,
+)
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import sample_tanh_gaussian
 from camrl_jax.sharding import replicate
@@ -56,8 +60,10 @@ def mlp_by_hand(layers, x):
     return x @ layers[names[-1]]["kernel"] + layers[names[-1]]["bias"]
 
 
+@pytest.mark.pure
 def test_one_hot_task_input_of_actor_and_critic():
     nets = networks()
+    actor, critic = jax.jit(nets.actor.apply), jax.jit(nets.critic.apply)
     obs = jax.random.normal(jax.random.key(0), (6, OBS))
     action = jax.random.uniform(jax.random.key(1), (6, ACT), minval=-1, maxval=1)
     task = jnp.array([0, 1, 2, 0, 1, 2])
@@ -66,10 +72,10 @@ def test_one_hot_task_input_of_actor_and_critic():
     layers = actor_params["params"]["TaskConditionedMLP_0"]
     assert layers["Dense_0"]["kernel"].shape == (OBS + T, 16)
     out = mlp_by_hand(layers, jnp.concatenate([obs, one_hot], -1))
-    mean, log_std = nets.actor.apply(actor_params, obs, task)
+    mean, log_std = actor(actor_params, obs, task)
     np.testing.assert_allclose(mean, out[:, :ACT], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(log_std, jnp.clip(out[:, ACT:], -20.0, 2.0), rtol=1e-5, atol=1e-6)
-    same_obs = nets.actor.apply(actor_params, jnp.repeat(obs[:1], T, 0), jnp.arange(T))[0]
+    same_obs = actor(actor_params, jnp.repeat(obs[:1], T, 0), jnp.arange(T))[0]
     assert not np.allclose(same_obs[0], same_obs[1])  # the task index changes the output
 
     critic_params = nets.critic.init(jax.random.key(3), obs, action, task)
@@ -77,7 +83,7 @@ def test_one_hot_task_input_of_actor_and_critic():
     x = jnp.concatenate([obs, one_hot, action], -1)
     expected = jnp.stack([mlp_by_hand(task_slice(twins, i), x)[:, 0] for i in range(2)])
     np.testing.assert_allclose(
-        nets.critic.apply(critic_params, obs, action, task), expected, rtol=1e-5, atol=1e-6
+        critic(critic_params, obs, action, task), expected, rtol=1e-5, atol=1e-6
     )
 
 
@@ -93,7 +99,7 @@ def test_heads_select_the_tasks_output_layer():
     params = nets.actor.init(jax.random.key(1), obs, task)
     layers = params["params"]["TaskConditionedMLP_0"]
     assert layers[LAST]["kernel"].shape == (16, T * 2 * ACT)
-    mean, log_std = nets.actor.apply(params, obs, task)
+    mean, log_std = jax.jit(nets.actor.apply)(params, obs, task)
     x = jnp.concatenate([obs, jax.nn.one_hot(task, T)], -1)
     for n, t in enumerate(np.asarray(task)):
         head = dict(layers)  # the t-th output head: columns t*2A .. (t+1)*2A of the last layer
@@ -107,13 +113,33 @@ def test_heads_select_the_tasks_output_layer():
         np.testing.assert_allclose(log_std[n], jnp.clip(out[ACT:], -20, 2), rtol=1e-5, atol=1e-6)
 
 
+LOSS_CFG = SACConfig(hidden=(16, 16), batch_size=B, target_entropy_scale=0.7)
+LOG_ALPHA = (-1.0, 0.0, 0.5)  # distinct per-task temperatures
+
+
+def loss_functions(nets, discrete):
+    """The shared agent's functions on `nets` (built for T tasks) with `LOSS_CFG`."""
+    act_dim = NUM_ACTIONS if discrete else ACT
+    return make_shared_sac_functions(LOSS_CFG, OBS, act_dim, T, nets, discrete=discrete)
+
+
 def loss_state(shared, discrete):
     """An initial state with distinct per-task temperatures and a target critic unlike the
     online one, so that both enter the losses."""
     state = shared.init(jax.random.key(0), T, MASKS if discrete else None)
     noise = jax.random.normal(jax.random.key(9), (1,))
     target = jax.tree.map(lambda x: 0.5 * x + 0.1 * noise, state.critic_params)
-    return state.replace(log_alpha=jnp.array([-1.0, 0.0, 0.5]), target_critic_params=target)
+    return state.replace(log_alpha=jnp.array(LOG_ALPHA), target_critic_params=target)
+
+
+def state_of(actor_params, critic_params, target_params, discrete) -> SharedSACState:
+    """The part of a `SharedSACState` the losses read (no optimiser states): `LOG_ALPHA` and,
+    discrete, `MASKS`."""
+    mask = MASKS if discrete else np.ones((T, ACT), bool)
+    return SharedSACState(
+        actor_params, critic_params, target_params, jnp.array(LOG_ALPHA), None, None, None,
+        jnp.zeros((), jnp.int32), jnp.asarray(mask),
+    )  # fmt: skip
 
 
 def reference_losses(nets, cfg, state, batch, critic_keys, actor_keys, discrete):
@@ -156,20 +182,18 @@ def reference_losses(nets, cfg, state, batch, critic_keys, actor_keys, discrete)
     return jnp.stack(critic_loss), jnp.stack(actor_loss), jnp.stack(alpha_loss)
 
 
-@pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
-def test_per_task_losses_match_a_loop_over_tasks(discrete):
-    cfg = SACConfig(hidden=(16, 16), batch_size=B, target_entropy_scale=0.7)
-    nets = networks(discrete=discrete)
-    act_dim = NUM_ACTIONS if discrete else ACT
-    shared = make_shared_sac_functions(cfg, OBS, act_dim, T, nets, discrete=discrete)
-    state = loss_state(shared, discrete)
+def assert_losses_match_a_loop_over_tasks(nets, state, discrete):
+    """`critic_losses`, `actor_losses` and `alpha_losses` of `loss_functions(nets)`, jitted (op
+    by op in a test's `[eager]` variant), equal `reference_losses`' loop over the tasks at
+    `state`; returns the functions, the batch and the reference losses."""
+    shared = loss_functions(nets, discrete)
     batch = random_batch(jax.random.key(1), discrete)
     critic_keys = jax.random.split(jax.random.key(2), T)
     actor_keys = jax.random.split(jax.random.key(3), T)
-    expected = reference_losses(nets, cfg, state, batch, critic_keys, actor_keys, discrete)
+    expected = reference_losses(nets, LOSS_CFG, state, batch, critic_keys, actor_keys, discrete)
 
-    critic_loss, _ = shared.critic_losses(state.critic_params, state, batch, critic_keys)
-    actor_loss, log_prob = shared.actor_losses(
+    critic_loss, _ = jax.jit(shared.critic_losses)(state.critic_params, state, batch, critic_keys)
+    actor_loss, log_prob = jax.jit(shared.actor_losses)(
         state.actor_params,
         state.critic_params,
         state.log_alpha,
@@ -177,11 +201,21 @@ def test_per_task_losses_match_a_loop_over_tasks(discrete):
         actor_keys,
         state.action_mask,
     )
-    alpha_loss = shared.alpha_losses(state.log_alpha, log_prob, state.action_mask)
-    for got, want in zip((critic_loss, actor_loss, alpha_loss), expected):
-        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    alpha_loss = jax.jit(shared.alpha_losses)(state.log_alpha, log_prob, state.action_mask)
+    got = (critic_loss, actor_loss, alpha_loss)
+    for name, value, want in zip(("critic", "actor", "alpha"), got, expected):
+        np.testing.assert_allclose(value, want, rtol=1e-5, atol=1e-5, err_msg=name)
+    return shared, batch, expected
+
+
+@pytest.mark.pure
+@pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
+def test_per_task_losses_match_a_loop_over_tasks(discrete):
+    nets = networks(discrete=discrete)
+    state = loss_state(loss_functions(nets, discrete), discrete)
+    shared, batch, expected = assert_losses_match_a_loop_over_tasks(nets, state, discrete)
     if discrete:  # exact expectations, no sampling: the update's metrics are the same losses
-        _, metrics = shared.update(state, batch, jax.random.key(4))
+        _, metrics = jax.jit(shared.update)(state, batch, jax.random.key(4))
         np.testing.assert_allclose(metrics["critic_loss"], expected[0], rtol=1e-5, atol=1e-5)
 
 

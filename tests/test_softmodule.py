@@ -1,17 +1,21 @@
 """Soft Modularization networks: routing is row-stochastic and task-dependent, the forward pass
-equals the published structure written out by hand, shapes, the log-std clamp."""
+equals the published structure written out by hand, shapes, the log-std clamp, and the shared
+agent's per-task losses on them against a loop over tasks."""
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import task as twin_slice
+from test_shared_sac import assert_losses_match_a_loop_over_tasks, state_of
 
 from camrl_jax.baselines.softmodule import make_softmodule_networks, routing_weights
 
-T, OBS, ACT, N = 3, 5, 2, 8
+T, OBS, ACT, N = 3, 5, 2, 8  # those of test_shared_sac.py, whose loss reference runs here too
 HIDDEN = (16, 16, 8)  # state embedding 16-16, modules of width 8
 
 
@@ -77,6 +81,7 @@ def reference(params, x, task, num_layers, num_modules):
     return dense(p["head"], out), np.stack(weights, axis=1), last
 
 
+@pytest.mark.pure
 @pytest.mark.parametrize("num_layers, num_modules", [(2, 2), (3, 3)])
 def test_forward_and_routing_equal_the_published_structure_by_hand(num_layers, num_modules):
     shape = dict(num_layers=num_layers, num_modules=num_modules)
@@ -84,14 +89,14 @@ def test_forward_and_routing_equal_the_published_structure_by_hand(num_layers, n
     obs, action, task = inputs()
     actor, critic = random_params(nets, obs, action, task)
     out, layers, last = reference(actor, obs, task, num_layers, num_modules)
-    mean, log_std = nets.actor.apply(actor, obs, task)
+    mean, log_std = jax.jit(nets.actor.apply)(actor, obs, task)
     np.testing.assert_allclose(mean, out[:, :ACT], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(log_std, np.clip(out[:, ACT:], -20, 2), rtol=1e-4, atol=1e-5)
-    routing = routing_weights(nets.actor, actor, obs, task)
+    routing = jax.jit(functools.partial(routing_weights, nets.actor))(actor, obs, task)
     np.testing.assert_allclose(routing.layers, layers, rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(routing.output, last, rtol=1e-4, atol=1e-6)
 
-    q = nets.critic.apply(critic, obs, action, task)
+    q = jax.jit(nets.critic.apply)(critic, obs, action, task)
     for k in range(2):
         one = {"params": twin_slice(critic, k)["params"]["VmapSoftModuleQ_0"]}
         x = jnp.concatenate([obs, action], -1)
@@ -106,8 +111,11 @@ def test_routing_weights_are_row_stochastic_and_depend_on_the_task():
     nets = make_softmodule_networks(ACT, T, HIDDEN, num_layers=L, num_modules=M)
     obs, action, task = inputs()
     actor, critic = random_params(nets, obs, action, task)
-    actor_routing = routing_weights(nets.actor, actor, obs, task)
-    critic_routing = routing_weights(nets.critic, critic, obs, action, task)
+    actor_routing_of = jax.jit(functools.partial(routing_weights, nets.actor))
+    actor_routing = actor_routing_of(actor, obs, task)
+    critic_routing = jax.jit(functools.partial(routing_weights, nets.critic))(
+        critic, obs, action, task
+    )
     assert actor_routing.layers.shape == (N, L - 1, M, M)
     assert actor_routing.output.shape == (N, M)
     assert critic_routing.layers.shape == (2, N, L - 1, M, M)
@@ -118,7 +126,7 @@ def test_routing_weights_are_row_stochastic_and_depend_on_the_task():
             np.testing.assert_allclose(weights.sum(-1), 1.0, rtol=1e-5)
 
     same_obs = jnp.broadcast_to(obs[:1], (N, OBS))  # tasks 0, 1, 2, 0, ..
-    per_task = routing_weights(nets.actor, actor, same_obs, task)
+    per_task = actor_routing_of(actor, same_obs, task)
     assert not np.allclose(per_task.layers[0], per_task.layers[1], atol=1e-4)
     assert not np.allclose(per_task.output[1], per_task.output[2], atol=1e-4)
     np.testing.assert_allclose(per_task.layers[0], per_task.layers[3], rtol=1e-6)
@@ -158,6 +166,7 @@ def test_shapes_continuous_discrete_and_image():
     assert q.shape == (2, N, 6) and np.all(np.isfinite(q))
 
 
+@pytest.mark.pure
 def test_log_std_is_clamped():
     nets = make_softmodule_networks(ACT, T, HIDDEN, log_std_range=(-5.0, 1.0))
     obs, action, task = inputs()
@@ -165,6 +174,20 @@ def test_log_std_is_clamped():
     head = actor["params"]["SoftModularNet_0"]["head"]
     head["kernel"] = jnp.zeros_like(head["kernel"])
     head["bias"] = jnp.array([0.3, -0.2, 50.0, -50.0])
-    mean, log_std = nets.actor.apply(actor, obs, task)
+    mean, log_std = jax.jit(nets.actor.apply)(actor, obs, task)
     np.testing.assert_allclose(mean, np.broadcast_to([0.3, -0.2], (N, ACT)), rtol=1e-6)
     np.testing.assert_array_equal(log_std, np.broadcast_to([1.0, -5.0], (N, ACT)))
+
+
+@pytest.mark.pure
+def test_per_task_losses_match_a_loop_over_tasks():
+    """The shared agent's vmapped critic, actor and temperature losses on Soft-Module networks
+    equal single-task SAC's losses of each task on its rows, one task at a time
+    (`test_shared_sac.reference_losses`): random parameters, a target critic unlike the online
+    one, distinct temperatures."""
+    nets = make_softmodule_networks(ACT, T, HIDDEN)
+    obs, action, task = inputs()
+    actor, critic = random_params(nets, obs, action, task)
+    _, target = random_params(nets, obs, action, task, seed=1)
+    state = state_of(actor, critic, target, discrete=False)
+    assert_losses_match_a_loop_over_tasks(nets, state, discrete=False)

@@ -1,5 +1,6 @@
 """YOLOR-SAC networks: at init every task is the plain shared MLP, implicit vectors follow the
-hand formula, no one-hot input, shapes, two independent critics."""
+hand formula, no one-hot input, shapes, two independent critics, and the shared agent's per-task
+losses on them against a loop over tasks."""
 
 from __future__ import annotations
 
@@ -8,10 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import task as twin_slice
+from test_shared_sac import assert_losses_match_a_loop_over_tasks, state_of
 
 from camrl_jax.baselines.yolor import make_yolor_networks
 
-T, OBS, ACT, N = 3, 5, 2, 8
+T, OBS, ACT, N = 3, 5, 2, 8  # those of test_shared_sac.py, whose loss reference runs here too
 HIDDEN = (16, 16)
 
 
@@ -74,8 +76,10 @@ def with_implicit(params, path, seed):
     return params
 
 
+@pytest.mark.pure
 def test_init_every_task_is_the_plain_shared_mlp(initialised):
     nets, actor, critic = initialised
+    actor_apply, critic_apply = jax.jit(nets.actor.apply), jax.jit(nets.critic.apply)
     implicit = actor["params"]["ImplicitMLP_0"]
     np.testing.assert_array_equal(implicit["implicit_add"], np.zeros((T, HIDDEN[-1])))
     np.testing.assert_array_equal(implicit["implicit_mul"], np.ones((T, 2 * ACT)))
@@ -90,17 +94,17 @@ def test_init_every_task_is_the_plain_shared_mlp(initialised):
     obs, action, task = inputs()
     same_obs = jnp.broadcast_to(obs[:1], (N, OBS))
     same_action = jnp.broadcast_to(action[:1], (N, ACT))
-    mean, log_std = nets.actor.apply(actor, same_obs, task)
+    mean, log_std = actor_apply(actor, same_obs, task)
     np.testing.assert_allclose(mean, np.broadcast_to(mean[:1], mean.shape), rtol=1e-6)
-    q = nets.critic.apply(critic, same_obs, same_action, task)
+    q = critic_apply(critic, same_obs, same_action, task)
     np.testing.assert_allclose(q, np.broadcast_to(q[:, :1], q.shape), rtol=1e-6)
 
     # equal to the plain MLP (the implicit vectors left out of the formula)
     expected_mean, expected_log_std = reference(actor, obs, task, (-5.0, 1.0), implicit=False)
-    mean, log_std = nets.actor.apply(actor, obs, task)
+    mean, log_std = actor_apply(actor, obs, task)
     np.testing.assert_allclose(mean, expected_mean, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(log_std, expected_log_std, rtol=1e-5, atol=1e-6)
-    q = nets.critic.apply(critic, obs, action, task)
+    q = critic_apply(critic, obs, action, task)
     expected = critic_reference(critic, obs, action, task, implicit=False)
     np.testing.assert_allclose(q, expected, rtol=1e-5, atol=1e-6)
     assert not np.allclose(q[0], q[1], atol=1e-4)  # two independently initialised critics
@@ -109,14 +113,15 @@ def test_init_every_task_is_the_plain_shared_mlp(initialised):
 @pytest.mark.pure
 def test_implicit_vectors_follow_the_hand_formula(initialised):
     nets, actor, critic = initialised
+    actor_apply, critic_apply = jax.jit(nets.actor.apply), jax.jit(nets.critic.apply)
     obs, action, task = inputs()
     actor = with_implicit(actor, ["ImplicitMLP_0"], seed=1)
-    mean, log_std = nets.actor.apply(actor, obs, task)
+    mean, log_std = actor_apply(actor, obs, task)
     expected_mean, expected_log_std = reference(actor, obs, task, (-5.0, 1.0))
     np.testing.assert_allclose(mean, expected_mean, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(log_std, expected_log_std, rtol=1e-5, atol=1e-6)
     same_obs = jnp.broadcast_to(obs[:1], (N, OBS))
-    mean, _ = nets.actor.apply(actor, same_obs, task)
+    mean, _ = actor_apply(actor, same_obs, task)
     assert not np.allclose(mean[0], mean[1], atol=1e-4)
     np.testing.assert_allclose(mean[0], mean[3], rtol=1e-6)
 
@@ -126,8 +131,8 @@ def test_implicit_vectors_follow_the_hand_formula(initialised):
         implicit = changed["params"]["VmapYOLORQ_0"]["ImplicitMLP_0"]
         original = critic["params"]["VmapYOLORQ_0"]["ImplicitMLP_0"][name][0]
         implicit[name] = implicit[name].at[0].set(original)
-    q_before = nets.critic.apply(critic, obs, action, task)
-    q = nets.critic.apply(changed, obs, action, task)
+    q_before = critic_apply(critic, obs, action, task)
+    q = critic_apply(changed, obs, action, task)
     expected = critic_reference(changed, obs, action, task)
     np.testing.assert_allclose(q, expected, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(q[0], q_before[0])
@@ -159,3 +164,17 @@ def test_shapes_continuous_discrete_and_image(initialised):
     assert nets.actor.apply(actor, frames, task).shape == (N, 6)
     q = nets.critic.apply(critic, frames, None, task)
     assert q.shape == (2, N, 6) and np.all(np.isfinite(q))
+
+
+@pytest.mark.pure
+def test_per_task_losses_match_a_loop_over_tasks(initialised):
+    """The shared agent's vmapped critic, actor and temperature losses on YOLOR networks equal
+    single-task SAC's losses of each task on its rows, one task at a time
+    (`test_shared_sac.reference_losses`): random implicit vectors (so the tasks differ), a
+    target critic with other ones, distinct temperatures."""
+    nets, actor, critic = initialised
+    path = ["VmapYOLORQ_0", "ImplicitMLP_0"]
+    actor = with_implicit(actor, ["ImplicitMLP_0"], seed=1)
+    critic, target = with_implicit(critic, path, seed=2), with_implicit(critic, path, seed=3)
+    state = state_of(actor, critic, target, discrete=False)
+    assert_losses_match_a_loop_over_tasks(nets, state, discrete=False)
