@@ -10,7 +10,8 @@ The public API, short and explicit:
 - CAMRL (`camrl_jax.camrl`): `soft_rank`, `hard_rank`, `frank_wolfe`, `l1_ball_lmo`, the
   objective, the indicator and the curriculum steps;
 - the baselines (`ALGO=ac, mtsac, mhsac, pcgrad, distral, softmodule, yolor`): the `Agent`
-  interface and `make_agent` in `camrl_jax.agents`, the algorithms in `camrl_jax.baselines`;
+  interface in `camrl_jax.agent`, the registry of every `ALGO` in `camrl_jax.algorithms`, the
+  algorithms in `camrl_jax.baselines`;
 - training: `Trainer` and `train` live in `camrl_jax.train`.
 """
 

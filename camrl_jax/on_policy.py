@@ -12,8 +12,9 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from camrl_jax.agents import Agent
-from camrl_jax.baselines.ac import Rollout, make_ac
+from camrl_jax.agent import Agent
+from camrl_jax.algorithms import make_learner
+from camrl_jax.baselines.ac import Rollout
 from camrl_jax.train import Trainer
 
 
@@ -21,16 +22,7 @@ class OnPolicyTrainer(Trainer):
     """`ALGO=ac`: `Trainer` with rollouts and actor-critic updates instead of replay."""
 
     def build_agent(self) -> Agent:
-        cfg, env = self.cfg, self.env
-        self.ac = make_ac(
-            cfg.ac,
-            cfg.sac,
-            env.obs_dim,
-            env.act_dim,
-            discrete=env.discrete,
-            image_shape=env.image_shape,
-            prestrided=env.image_prestrided,
-        )
+        self.ac = make_learner(self.cfg, self.env, self.num_tasks)
         return Agent(self.ac.init, self.ac.act, self.ac.act_deterministic, None, self.ac.shard)
 
     def _init_storage(self, replay_capacity: int | None) -> None:

@@ -15,7 +15,8 @@ targets, the policy loss and the temperature loss.
 
 `make_multitask_step` wraps `update` into the jitted training call: `G` steps of
 `jax.vmap(update)` over all `T` tasks in one `lax.scan`, sampling from the replay buffer
-inside the scan, with the state donated.
+inside the scan, with the state donated. `sac_agent` is all of it as an `Agent`
+(`camrl_jax.agent`): T independent SAC agents, `ALGO=sac` and CAMRL's learner.
 
 The actor update takes an `ActorRegulariser` (CAMRL's `kappa * Omega_t`, SPEC section 6): a
 scale `c` of the policy loss, so that Adam sees the gradient of `(1 + c) L(w)`, and a
@@ -36,8 +37,10 @@ import optax
 from flax import struct
 
 from camrl_jax import replay as rb
+from camrl_jax.agent import POLICY_FIELDS, Agent, actor_sq_norms, keep_fields
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import make_networks, masked_log_softmax, sample_tanh_gaussian
+from camrl_jax.sharding import shard_tasks
 
 Params = Any
 
@@ -349,3 +352,31 @@ def make_multitask_update(sac: SAC, batch_size: int, num_updates: int) -> Callab
         return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
 
     return step
+
+
+def sac_agent(sac: SAC) -> Agent:
+    """T independent SAC agents (`ALGO=sac`): `make_sac`'s single-task functions vmapped over
+    the `[T, ...]`-stacked `SACState`."""
+
+    def act(state, obs, keys):
+        return jax.vmap(sac.act)(state.actor_params, obs, keys, state.action_mask)
+
+    def act_deterministic(state, obs):
+        return jax.vmap(sac.act_deterministic)(state.actor_params, obs, state.action_mask)
+
+    def make_update(batch_size: int, num_updates: int):
+        return make_multitask_update(sac, batch_size, num_updates)
+
+    def diagnostics(state, obs):
+        """`actor_sq_norm [T]`: `||w_t||^2` of each actor; `actor_dead_units [T]`: the fraction
+        of its first hidden layer's ReLU units that are zero on every state of `obs [T, M, o]`."""
+        pre = jax.vmap(sac.first_hidden)(state.actor_params, obs)  # [T, M, H]
+        return {
+            "actor_sq_norm": actor_sq_norms(state.actor_params),
+            "actor_dead_units": jnp.mean(jnp.all(pre <= 0.0, axis=1), axis=-1),
+        }
+
+    return Agent(
+        sac.init_stacked, act, act_deterministic, make_update, shard_tasks,
+        keep_fields(*POLICY_FIELDS), diagnostics,
+    )  # fmt: skip

@@ -2,7 +2,7 @@
 
 Parallel mode (SPEC section 2) trains every task together: each chunk of `update_every` env
 steps per task is inserted into the replay buffer in one call, then `update_every *
-updates_per_step` updates of the run's `Agent` (`camrl_jax.agents`) run in one jitted call.
+updates_per_step` updates of the run's `Agent` (`camrl_jax.agent`) run in one jitted call.
 
 With `ALGO=sac` that is the paper's "Single SAC" row: T independent vmapped SAC agents, no term
 couples tasks; the off-policy baselines (`mtsac`, `mhsac`, `pcgrad`, `distral`, `softmodule`,
@@ -34,7 +34,7 @@ import numpy as np
 
 from camrl_jax import distributed
 from camrl_jax import replay as rb
-from camrl_jax.agents import SHARED_NETWORK_ALGOS, make_agent
+from camrl_jax.algorithms import MULTI_PROCESS_ALGOS, SHARED_NETWORK_ALGOS, make_learner
 from camrl_jax.checkpoint import (
     Checkpointer,
     abstract,
@@ -42,7 +42,7 @@ from camrl_jax.checkpoint import (
     rng_state,
     set_rng_state,
 )
-from camrl_jax.config import ALGOS, ConfigError, TrainConfig, replay_capacity_for, validate
+from camrl_jax.config import ConfigError, TrainConfig, replay_capacity_for, validate
 from camrl_jax.envs import TASK_SETS, TaskEnv, UnknownTaskSetError, get_task_set, make_env
 from camrl_jax.errors import NonFiniteError  # re-exported: `from camrl_jax.train import`
 from camrl_jax.evaluate import evaluate
@@ -74,10 +74,9 @@ DIAGNOSTIC_STATES = 256  # replay states per task that `actor_dead_units` looks 
 CKPT_SECONDS = 600.0
 # Record fields that differ between identical runs.
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
-# What a multi-process run supports: the parallel-mode trainer on host-stepped suites whose
-# tasks can be built apart (CAMRL's curriculum mode and the on-policy loop run in one process).
+# The suites a multi-process run supports (the algorithms: `algorithms.MULTI_PROCESS_ALGOS`):
+# host-stepped suites whose tasks can be built apart.
 MULTI_PROCESS_SUITES = ("metaworld", "atari")
-MULTI_PROCESS_ALGOS = tuple(a for a in ALGOS if a not in ("camrl", "ac"))
 
 
 class EpisodeStats:
@@ -209,8 +208,8 @@ class Trainer:
         return distributed.gather_tasks(rows) if self.processes > 1 else np.asarray(rows)
 
     def build_agent(self):
-        """The run's `Agent` (`camrl_jax.agents.make_agent`)."""
-        return make_agent(self.cfg, self.env, self.num_tasks)
+        """The run's `Agent` (`camrl_jax.algorithms.make_learner`)."""
+        return make_learner(self.cfg, self.env, self.num_tasks)
 
     def _init_storage(self, replay_capacity: int | None) -> None:
         """The replay buffer (split over the task mesh) and the jitted insert and update."""

@@ -39,6 +39,7 @@ import sys
 import time
 from pathlib import Path
 
+from camrl_jax.config import ALGOS
 from camrl_jax.sharding import use_all_cpu_cores
 
 PEER = Path(__file__).resolve().parents[1] / ".." / "shared" / "bench" / "torch_peer_sac.py"
@@ -60,7 +61,7 @@ def _peak_memory_mb() -> dict:
     return {"peak_rss_mb": round(own, 1), "peak_rss_largest_child_mb": round(children, 1)}
 
 
-UPDATE_ALGOS = ("sac", "ac", "mtsac", "mhsac", "pcgrad", "distral", "softmodule", "yolor")
+UPDATE_ALGOS = tuple(a for a in ALGOS if a != "camrl")  # camrl's update is sac's
 
 
 def _random_replay(t: int, capacity: int, obs_dim: int, act_dim: int):
@@ -89,7 +90,7 @@ def _update_runner(algo: str, args, mesh):
 
     import jax
 
-    from camrl_jax.agents import make_agent
+    from camrl_jax.algorithms import make_learner
     from camrl_jax.config import SACConfig, TrainConfig
     from camrl_jax.sharding import shard_tasks
 
@@ -101,9 +102,9 @@ def _update_runner(algo: str, args, mesh):
     )  # fmt: skip
     box = {"i": 0}
     if algo == "ac":
-        from camrl_jax.baselines.ac import Rollout, make_ac
+        from camrl_jax.baselines.ac import Rollout
 
-        ac = make_ac(cfg.ac, cfg.sac, obs_dim, act_dim)
+        ac = make_learner(cfg, spec)
         box["state"] = ac.shard(ac.init(jax.random.key(0), t), mesh)
         n, keys = cfg.ac.n_steps, jax.random.split(jax.random.key(2), 4)
         rollout = Rollout(
@@ -117,7 +118,7 @@ def _update_runner(algo: str, args, mesh):
         rollout = shard_tasks(rollout, mesh)
         step, data, per_call = jax.jit(ac.update, donate_argnums=0), rollout, 1
     else:
-        agent = make_agent(cfg, spec)
+        agent = make_learner(cfg, spec)
         box["state"] = agent.shard(agent.init(jax.random.key(0), t, None), mesh)
         data = shard_tasks(_random_replay(t, 10_000, obs_dim, act_dim), mesh)
         step = jax.jit(agent.make_update(args.batch, args.updates), donate_argnums=0)

@@ -8,7 +8,8 @@ that recorded them (the same CPU model, jax and numpy versions) the check is bit
 equal, every array's sha256 equal. Elsewhere XLA's CPU code may round differently, so numbers
 and sums are compared to 1e-5 and the hashes are not.
 
-The suite runs the cases on conftest's `FakeTaskEnv` ('fake-<algo>'). The same algorithms on
+The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs three of them). The
+same algorithms on
 Meta-World mt3 ('mt3-<algo>', about a minute each op by op) and sac and camrl on Brax
 cheetah-vel on device ('cheetah-vel-<algo>', jitted: minutes of compiling) are checked outside
 it: `python tests/test_reference_outputs.py --check mt3-sac cheetah-vel-camrl ...`; `--record`
@@ -36,8 +37,11 @@ from camrl_jax.config import ACConfig, CAMRLConfig
 
 REFERENCE = Path(__file__).with_name("reference_outputs.json")
 ALGOS = ("sac", "camrl", "mtsac", "distral", "ac")
-SUITE_CASES = tuple(f"fake-{algo}" for algo in ALGOS)  # conftest's FakeTaskEnv
-SIMULATOR_CASES = (*(f"mt3-{algo}" for algo in ALGOS), "cheetah-vel-sac", "cheetah-vel-camrl")
+FAKE_CASES = tuple(f"fake-{algo}" for algo in ALGOS)  # conftest's FakeTaskEnv
+# In the suite: the host loop's two modes and mutual evaluation (camrl's warm-up epoch is the
+# sac run's loop), a shared-network agent, the on-policy loop.
+SUITE_CASES = ("fake-camrl", "fake-mtsac", "fake-ac")
+OUTSIDE_CASES = (*(f"mt3-{algo}" for algo in ALGOS), "cheetah-vel-sac", "cheetah-vel-camrl")
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
 
 
@@ -154,7 +158,7 @@ def test_a_run_reproduces_its_recorded_outputs(case: str) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("cases", nargs="+", choices=(*SUITE_CASES, *SIMULATOR_CASES))
+    parser.add_argument("cases", nargs="+", choices=(*FAKE_CASES, *OUTSIDE_CASES))
     mode = parser.add_mutually_exclusive_group(required=True)
     mode.add_argument("--record", action="store_true", help="run and store the cases")
     mode.add_argument("--check", action="store_true", help="run and compare with the store")

@@ -35,7 +35,7 @@ import optax
 from flax import struct
 
 from camrl_jax import replay as rb
-from camrl_jax.agents import POLICY_FIELDS, Agent, keep_fields
+from camrl_jax.agent import POLICY_FIELDS, Agent, keep_fields
 from camrl_jax.config import DistralConfig, SACConfig
 from camrl_jax.nets import (
     make_networks,
@@ -367,7 +367,7 @@ def make_distral(
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
 ) -> Agent:
-    """`ALGO=distral` as an `Agent` (`camrl_jax.agents`); see the module docstring.
+    """`ALGO=distral` as an `Agent` (`camrl_jax.agent`); see the module docstring.
 
     `discrete`: categorical policies over `act_dim` (padded) actions, each task's mask from
     `init`; `image_shape`/`prestrided`: the conv torso in every network, as `make_sac`."""

@@ -41,7 +41,7 @@ import optax
 from flax import struct
 
 from camrl_jax import replay as rb
-from camrl_jax.agents import POLICY_FIELDS, Agent, keep_fields
+from camrl_jax.agent import POLICY_FIELDS, Agent, keep_fields
 from camrl_jax.baselines.networks import SharedNetworks
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import masked_log_softmax, sample_tanh_gaussian

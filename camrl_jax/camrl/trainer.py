@@ -16,7 +16,8 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax import replay as rb
-from camrl_jax.agents import Agent, env_sac, sac_agent
+from camrl_jax.agent import Agent
+from camrl_jax.algorithms import env_sac
 from camrl_jax.camrl.curriculum import (
     init_camrl_state,
     make_position_step,
@@ -29,6 +30,7 @@ from camrl_jax.checkpoint import rng_state, set_rng_state
 from camrl_jax.config import TrainConfig
 from camrl_jax.envs import TaskEnv
 from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, check_finite, too_many_crashes
+from camrl_jax.sac import sac_agent
 from camrl_jax.train import Trainer
 
 
