@@ -4,15 +4,14 @@ budget of seconds). A change of the loop that changes any number fails here.
 
 `tests/reference_outputs.json` holds, per case, every record of `metrics.jsonl` (wall-clock
 fields left out) and, per checkpoint array, its sha256 and float64 sum. On the machine kind
-that recorded them (the same CPU model, jax and numpy versions) the check is bitwise: records
-equal, every array's sha256 equal. Elsewhere XLA's CPU code may round differently, so numbers
-and sums are compared to 1e-5 and the hashes are not.
+that recorded them (the same CPU model and flags, jax and numpy versions) the check is
+bitwise: records equal, every array's sha256 equal. Elsewhere XLA's CPU code may round
+differently, so numbers and sums are compared to 1e-5 and the hashes are not.
 
-The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs three of them). The
-same algorithms on
-Meta-World mt3 ('mt3-<algo>', about a minute each op by op) and sac and camrl on Brax
-cheetah-vel on device ('cheetah-vel-<algo>', jitted: minutes of compiling) are checked outside
-it: `python tests/test_reference_outputs.py --check mt3-sac cheetah-vel-camrl ...`; `--record`
+The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs three of them).
+The same algorithms on Meta-World mt3 ('mt3-<algo>', about a minute each op by op) and sac and
+camrl on Brax cheetah-vel on device ('cheetah-vel-<algo>', jitted: minutes of compiling) are
+checked outside it: `python tests/test_reference_outputs.py --check mt3-sac ...`; `--record`
 stores cases, only for a change meant to alter the numbers, with the reason in the commit.
 """
 
@@ -68,18 +67,24 @@ def case_config(case: str, out: Path):
 
 
 def machine() -> dict:
-    """What decides whether the same program gives the same bits."""
+    """What decides whether the same program gives the same bits: the CPU model and its
+    instruction-set flags (XLA compiles for the host's vector units), jax and numpy."""
     import jax
 
-    cpu = platform.processor()
+    info = {}
     try:
-        names = [
-            line for line in Path("/proc/cpuinfo").read_text().splitlines() if "model name" in line
-        ]
-        cpu = names[0].split(":", 1)[1].strip() if names else cpu
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    return {"cpu": cpu, "jax": jax.__version__, "numpy": np.__version__}
+    flags = " ".join(sorted(info.get("flags", "").split()))
+    return {
+        "cpu": info.get("model name", platform.processor()),
+        "cpu_flags": hashlib.sha256(flags.encode()).hexdigest()[:16],
+        "jax": jax.__version__,
+        "numpy": np.__version__,
+    }
 
 
 def run_case(case: str) -> dict:
