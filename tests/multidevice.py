@@ -1,5 +1,5 @@
 """Programs `tests/test_sharding.py` runs in subprocesses: JAX must start with the device count
-or the process group they need. `python tests/multidevice.py sharded` (4 forced host devices),
+or the process group they need. `python tests/multidevice.py sharded OUT` (4 forced host devices),
 `python tests/multidevice.py run OUT [PROCESS_ID NUM_PROCESSES PORT]` (one process of a
 multi-process run, or the one-process reference without the last three).
 """
@@ -43,37 +43,72 @@ def assert_close_leaves(a, b, what: str, atol: float = 1e-5) -> None:
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=atol, err_msg=f"{what}: leaf {i}")
 
 
-def sharded() -> None:
-    """Sharded over 4 devices equals unsharded; stacked leaves are really split; T that the
-    device count does not divide is refused; NaN detection still names task and quantity."""
+def records(run_dir: Path) -> list[dict]:
+    import json
+
+    return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+
+
+def sharded(out: str) -> None:
+    """Sharded over 4 devices equals unsharded; stacked leaves are really split; a checkpoint
+    written on 4 devices resumes on 1; T that the device count does not divide is refused; NaN
+    detection still names task and quantity."""
+    import shutil
+
     import jax
     from conftest import FakeTaskEnv
 
+    from camrl_jax.checkpoint import Checkpointer, abstract
     from camrl_jax.config import ConfigError
-    from camrl_jax.train import NonFiniteError, make_trainer
+    from camrl_jax.train import NonFiniteError, make_trainer, train
 
     assert len(jax.devices()) == 4, jax.devices()
-    for algo in ("distral", "camrl"):  # split and replicated leaves; CAMRL's computations
-        runs = []
-        for devices in (4, 1):
-            trainer = make_trainer(config(algo, devices=devices), FakeTaskEnv(num_tasks=T))
-            assert trainer.mesh.devices.size == devices
-            trainer.prefill()
-            records = [trainer.train_epoch(epoch) for epoch in range(2)]
-            split = [x for x in jax.tree.leaves(trainer.replay) if x.ndim and x.shape[0] == T]
-            assert split and all(len(x.sharding.device_set) == devices for x in split)
-            runs.append((host_leaves(trainer.state), records))
+    out = Path(out)
+    # Distral (split and replicated leaves), whole runs (records, evaluation, checkpoints)
+    runs = {}
+    for devices in (4, 1):
+        cfg = config("distral", devices=devices, out=str(out / f"distral{devices}"))
+        trainer = make_trainer(cfg, FakeTaskEnv(num_tasks=T))
+        assert trainer.mesh.devices.size == devices
+        trainer.run(Path(cfg.out))
+        assert_split(trainer, devices)
+        runs[devices] = host_leaves(trainer.state), records(Path(cfg.out))
+        if devices == 4:  # a NaN reward is named with its task when sharded
+            trainer.env = FakeTaskEnv(num_tasks=T, nan_after=0)
+            try:
+                trainer.train_epoch(2)
+            except NonFiniteError as e:
+                assert "non-finite reward in task 'fake-1'" in str(e), e
+            else:
+                raise AssertionError("the NaN reward was not detected")
             trainer.close()
-        (state4, rec4), (state1, rec1) = runs
-        # CAMRL's transfer matrix sums over tasks, in another order when sharded: Adam turns
-        # float noise in a near-zero gradient into up to lr-sized steps.
-        assert_close_leaves(state4, state1, f"{algo} state", 1e-4 if algo == "camrl" else 1e-5)
-        for r4, r1 in zip(rec4, rec1):
-            assert r4["mode"] == r1["mode"]
-            np.testing.assert_allclose(r4["train_return"], r1["train_return"], rtol=1e-4)
-            np.testing.assert_allclose(r4["critic_loss"], r1["critic_loss"], rtol=1e-3)
-        if algo == "camrl":
-            assert [r["mode"] for r in rec4] == ["parallel", "curriculum"]
+        else:
+            reference = trainer  # its arrays' shardings: those of a 1-device run
+    assert_same_run(runs[4], runs[1], "distral")
+    # The 4-device run resumed on 1 device from its checkpoint after epoch 1 (`devices` is a
+    # resumable field): as if killed before checkpoint 2 was written.
+    cut = out / "distral4"
+    shutil.rmtree(cut / "checkpoints" / "2")
+    train(config("distral", devices=1, out=str(cut)), FakeTaskEnv(num_tasks=T))
+    with Checkpointer(cut) as checkpointer:
+        arrays, _ = checkpointer.restore(None, abstract(reference.checkpoint_arrays()))
+    assert_same_run((host_leaves(arrays["agents"]), records(cut)), runs[1], "resumed distral")
+    assert [r["epoch"] for r in records(cut)] == [0, 1]
+    reference.close()
+    # CAMRL's computations: a parallel and a curriculum epoch
+    runs = {}
+    for devices in (4, 1):
+        trainer = make_trainer(config("camrl", devices=devices), FakeTaskEnv(num_tasks=T))
+        assert trainer.mesh.devices.size == devices
+        trainer.prefill()
+        epochs = [trainer.train_epoch(epoch) for epoch in range(2)]
+        assert_split(trainer, devices)
+        runs[devices] = host_leaves(trainer.state), epochs
+        trainer.close()
+    # CAMRL's transfer matrix sums over tasks, in another order when sharded: Adam turns
+    # float noise in a near-zero gradient into up to lr-sized steps.
+    assert_same_run(runs[4], runs[1], "camrl", atol=1e-4)
+    assert [r["mode"] for r in runs[4][1]] == ["parallel", "curriculum"]
     # The default device count: all 4 for stacked agents, 1 for a shared network on the CPU.
     for algo, devices in (("sac", 4), ("mtsac", 1)):
         trainer = make_trainer(config(algo), FakeTaskEnv(num_tasks=T))
@@ -84,15 +119,26 @@ def sharded() -> None:
         assert "devices=3 does not divide the 4 tasks" in str(e) and "1, 2, 4" in str(e), e
     else:
         raise AssertionError("devices=3 with 4 tasks was not refused")
-    trainer = make_trainer(config("sac", devices=4), FakeTaskEnv(num_tasks=T, nan_after=17))
-    trainer.prefill()
-    try:
-        trainer.train_epoch(0)
-    except NonFiniteError as e:
-        assert "non-finite reward in task 'fake-1'" in str(e), e
-    else:
-        raise AssertionError("the NaN reward was not detected")
     print("ok")
+
+
+def assert_split(trainer, devices: int) -> None:
+    """The replay buffer's `[T, ...]` leaves are split over the trainer's `devices`."""
+    import jax
+
+    split = [x for x in jax.tree.leaves(trainer.replay) if x.ndim and x.shape[0] == T]
+    assert split and all(len(x.sharding.device_set) == devices for x in split)
+
+
+def assert_same_run(a, b, what: str, atol: float = 1e-5) -> None:
+    """Two runs' `(state leaves, epoch records)` agree (float noise from the sharding)."""
+    (state_a, records_a), (state_b, records_b) = a, b
+    assert_close_leaves(state_a, state_b, f"{what} state", atol)
+    assert len(records_a) == len(records_b) == 2, what
+    for ra, rb in zip(records_a, records_b):
+        assert ra["mode"] == rb["mode"]
+        np.testing.assert_allclose(ra["train_return"], rb["train_return"], rtol=1e-4)
+        np.testing.assert_allclose(ra["critic_loss"], rb["critic_loss"], rtol=1e-3)
 
 
 def run(out: str, process_id: int | None = None, processes: int = 1, port: int = 0) -> None:
@@ -123,6 +169,6 @@ def run(out: str, process_id: int | None = None, processes: int = 1, port: int =
 if __name__ == "__main__":
     mode, *args = sys.argv[1:]
     if mode == "sharded":
-        sharded()
+        sharded(args[0])
     else:
         run(args[0], *map(int, args[1:]))

@@ -3,6 +3,7 @@ the networks, vmap == loop, masks, clipping of continuous actions and of gradien
 
 from __future__ import annotations
 
+import functools
 import math
 
 import chex
@@ -11,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import task
+from test_shared_sac import np_mlp
 
 from camrl_jax.baselines.ac import Rollout, ValueNetwork, make_ac, n_step_targets, stack_steps
 from camrl_jax.config import ACConfig, SACConfig
@@ -30,6 +32,14 @@ targets_of = jax.jit(n_step_targets, static_argnums=4)
 
 def build(discrete, cfg=CFG, sac_cfg=SAC_CFG):
     return make_ac(cfg, sac_cfg, OBS, DISC_ACT if discrete else CONT_ACT, discrete=discrete)
+
+
+@functools.cache
+def initial_state(discrete):
+    """`build(discrete).init(key 0, T, MASKS | None)` (independent per task) jitted (op by op in
+    an `[eager]` variant), once for the file."""
+    init = jax.jit(build(discrete).init, static_argnums=1)
+    return init(jax.random.key(0), T, MASKS if discrete else None)
 
 
 def reference_targets(reward, terminal, done, next_value, gamma):
@@ -122,26 +132,25 @@ def test_n_step_targets_on_random_rollouts_and_by_hand():
 def test_loss_and_advantages_match_the_formula_from_the_networks(discrete):
     """`-mean(log pi(a|s) A) - c_H mean(H) + c_V mean((R - V(s))^2)`, `A = R - V(s)`."""
     ac = build(discrete)
-    act_dim = DISC_ACT if discrete else CONT_ACT
-    actor = make_networks(act_dim, SAC_CFG.hidden, discrete=discrete).actor
-    critic = ValueNetwork(SAC_CFG.hidden)
     t = 1  # 3 valid actions in the discrete case
-    state = task(ac.init(jax.random.key(0), T, MASKS if discrete else None), t)
+    state = task(initial_state(discrete), t)
     r = task(random_rollout(1, discrete), t)
+    # the networks written out (float64): V(s), and the actor's logits or mean and log-std
+    critic = lambda obs: np_mlp(state.critic_params["params"]["MLP_0"], obs)[:, 0]
+    actor_out = np_mlp(state.actor_params["params"]["MLP_0"], r.obs)
 
-    values = np.asarray(critic.apply(state.critic_params, r.obs), np.float64)
-    next_values = critic.apply(state.critic_params, r.next_obs)
-    args = (np.asarray(x) for x in (r.reward, r.terminal, r.done, next_values))
+    values = critic(r.obs)
+    args = (np.asarray(x) for x in (r.reward, r.terminal, r.done, critic(r.next_obs)))
     targets = reference_targets(*args, SAC_CFG.gamma)
     advantage = targets - values
     if discrete:
-        logits = np.asarray(actor.apply(state.actor_params, r.obs), np.float64)
+        logits = actor_out
         valid = logits[:, MASKS[t]]  # actions 0..2
         log_pi = valid - np.log(np.exp(valid).sum(-1, keepdims=True))
         log_prob = log_pi[np.arange(N), np.asarray(r.action)]
         entropy = -np.sum(np.exp(log_pi) * log_pi, axis=-1)
     else:
-        mean, log_std = (np.asarray(x, np.float64) for x in actor.apply(state.actor_params, r.obs))
+        mean, log_std = actor_out[:, :CONT_ACT], np.clip(actor_out[:, CONT_ACT:], -20.0, 2.0)
         std = np.exp(log_std)
         density = np.exp(-0.5 * ((r.action - mean) / std) ** 2) / (std * math.sqrt(2 * math.pi))
         log_prob = np.log(density).sum(-1)
@@ -175,7 +184,7 @@ def test_gradients_stop_at_the_targets_and_at_the_advantage_in_the_policy_term()
     ac = build(False)
     actor = make_networks(CONT_ACT, SAC_CFG.hidden).actor
     critic = ValueNetwork(SAC_CFG.hidden)
-    state = task(ac.init(jax.random.key(0), T), 0)
+    state = task(initial_state(False), 0)
     r = task(random_rollout(3, False), 0)
     targets, advantage = jax.jit(ac.targets_and_advantages)(state.critic_params, r)
 
@@ -191,9 +200,8 @@ def test_gradients_stop_at_the_targets_and_at_the_advantage_in_the_policy_term()
 
     loss = lambda a, c: ac.loss(a, c, state.action_mask, r)[0]
     grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(state.actor_params, state.critic_params)
-    expected = (
-        jax.grad(policy_loss)(state.actor_params),
-        jax.grad(value_loss)(state.critic_params),
+    expected = jax.jit(lambda a, c: (jax.grad(policy_loss)(a), jax.grad(value_loss)(c)))(
+        state.actor_params, state.critic_params
     )
     chex.assert_trees_all_close(grads, expected, rtol=1e-4, atol=1e-6)
 
@@ -203,7 +211,7 @@ def test_gradients_stop_at_the_targets_and_at_the_advantage_in_the_policy_term()
 @pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
 def test_update_changes_every_task_and_stays_finite(discrete):
     ac = build(discrete)
-    state = ac.init(jax.random.key(0), T, MASKS if discrete else None)
+    state = initial_state(discrete)
     update, new = jax.jit(ac.update), state
     for i in range(2):
         rollout = random_rollout(i, discrete)
@@ -223,7 +231,7 @@ def test_update_changes_every_task_and_stays_finite(discrete):
 @pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
 def test_vmapped_update_equals_loop_over_tasks(discrete):
     ac = build(discrete)
-    state = ac.init(jax.random.key(0), T, MASKS if discrete else None)
+    state = initial_state(discrete)
     rollout = random_rollout(1, discrete)
     stacked, metrics = jax.jit(ac.update)(state, rollout, jax.random.key(2))
     update_task = jax.jit(ac.update_task)
@@ -258,7 +266,7 @@ def test_gradient_clipping_bounds_the_first_adam_step():
 
 def test_common_and_independent_initialisation():
     common = build(False, sac_cfg=SACConfig(hidden=(16, 16))).init(jax.random.key(0), T)
-    indep = build(False).init(jax.random.key(0), T)
+    indep = initial_state(False)
     for leaf in jax.tree.leaves((common.actor_params, common.critic_params)):
         assert leaf.shape[0] == T
         np.testing.assert_array_equal(leaf[0], leaf[2])
@@ -274,8 +282,7 @@ def test_stack_steps_puts_time_on_the_second_axis():
 
 # --- acting ------------------------------------------------------------------------------------
 def test_masked_actions_are_never_chosen():
-    ac = build(True)
-    state = ac.init(jax.random.key(0), T, MASKS)
+    ac, state = build(True), initial_state(True)
     # the last action (invalid for tasks 1 and 2) has by far the largest logit
     state = state.replace(actor_params=with_output_bias(state.actor_params, [0, 0, 0, 50.0]))
     obs = jnp.asarray(np.random.default_rng(1).normal(size=(T, OBS)), jnp.float32)
@@ -292,8 +299,7 @@ def test_masked_actions_are_never_chosen():
 
 
 def test_continuous_actions_are_raw_gaussian_and_the_env_action_is_clipped():
-    ac = build(False)
-    state = ac.init(jax.random.key(0), T)
+    ac, state = build(False), initial_state(False)
     mean, std = np.array([0.5, -3.0]), np.e  # zero weights: the output bias is (mean, log std)
     bias = np.concatenate([mean, np.log(std) * np.ones(CONT_ACT)])
     state = state.replace(actor_params=with_output_bias(state.actor_params, bias))

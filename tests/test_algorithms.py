@@ -11,6 +11,7 @@ import functools
 import json
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import FakeTaskEnv, tiny_train_config
@@ -20,7 +21,7 @@ from camrl_jax.baselines.networks import make_task_conditioned_networks
 from camrl_jax.baselines.shared_sac import make_shared_sac
 from camrl_jax.baselines.softmodule import make_softmodule_networks
 from camrl_jax.baselines.yolor import make_yolor_networks
-from camrl_jax.checkpoint import Checkpointer
+from camrl_jax.checkpoint import Checkpointer, abstract
 from camrl_jax.config import ALGOS, ACConfig, ConfigError, validate
 from camrl_jax.train import WALL_CLOCK_FIELDS, make_trainer, train
 
@@ -53,16 +54,23 @@ def jitted():
 @pytest.fixture(scope="module", autouse=True)
 def compile_each_program_once(tmp_path_factory):
     """A persistent compilation cache for this module, unless one is set (`make test` sets one
-    for the whole session): a run, its resume, a fresh trainer and the agent's update called
-    directly compile the same programs (new closures each time, so the in-memory caches miss),
+    for the whole session): a run, its two halves and the agent's update called directly
+    compile the same programs (new closures each time, so the in-memory caches miss),
     and compiling them (the update step above all: about 30 s for Soft Modularization on a
     loaded 2-core machine) is most of each run."""
     if jax.config.jax_compilation_cache_dir:
         yield
         return
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_entry_size_bytes")
+    names = (
+        "jax_compilation_cache_dir",
+        "jax_persistent_cache_min_entry_size_bytes",
+        "jax_persistent_cache_min_compile_time_secs",
+    )
     saved = {name: getattr(jax.config, name) for name in names}
     compilation_cache.set_cache_dir(str(tmp_path_factory.mktemp("compilation_cache")))
+    # every program, as `make test` does: by default only those compiling for 1 s or more
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     compilation_cache.reset_cache()
     yield
     for name, value in saved.items():
@@ -73,9 +81,14 @@ def compile_each_program_once(tmp_path_factory):
 @pytest.mark.parametrize("algo", BASELINES)
 def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
     """Two epochs in one go (their records: per-task metrics, env steps) against one epoch, a
-    new process-like trainer, one more epoch; then, for the shared-network baselines, a fresh
-    trainer's first update against the agent's (`assert_first_update_is_the_agents`)."""
-    full = train(tiny(algo, epochs=2, out=str(tmp_path / "full")), env=FakeTaskEnv())
+    new process-like trainer, one more epoch; for the shared-network baselines, the first update
+    of the uninterrupted run against the agent's (`assert_first_update_is_the_agents`)."""
+    full = tmp_path / "full"
+    trainer = make_trainer(tiny(algo, epochs=2, out=str(full)), FakeTaskEnv())
+    like, initial = abstract(trainer.checkpoint_arrays()), trainer.state
+    first = record_first_update(trainer) if algo in SHARED_NETWORKS else None
+    trainer.run(full)
+    trainer.close()
     for epoch, record in enumerate(read_metrics(full)):
         assert record["mode"] == "parallel"
         assert record["env_steps"] == (0 if algo == "ac" else 16) + 8 * (epoch + 1)
@@ -90,8 +103,6 @@ def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
         {k: v for k, v in r.items() if k not in WALL_CLOCK_FIELDS} for r in records
     ]
     assert strip(read_metrics(cut)) == strip(read_metrics(full))
-    trainer = make_trainer(tiny(algo, epochs=2), FakeTaskEnv())
-    like = trainer.checkpoint_arrays()
     with Checkpointer(full) as a, Checkpointer(cut) as b:
         left, right = a.restore(None, like)[0], b.restore(None, like)[0]
     assert jax.tree.structure(left) == jax.tree.structure(like)
@@ -102,31 +113,43 @@ def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
         log_std_range = (cfg.sac.log_std_min, cfg.sac.log_std_max)
         networks = SHARED_NETWORKS[algo](env.act_dim, 3, cfg.sac.hidden, log_std_range)
         agent = make_shared_sac(cfg.sac, env.obs_dim, env.act_dim, 3, networks)
-        assert_first_update_is_the_agents(trainer, agent)
+        assert_first_update_is_the_agents(cfg, initial, first, agent)
 
 
-def assert_first_update_is_the_agents(trainer, agent) -> None:
-    """The trainer's first update call (after the prefill and the first chunk's insert) equals,
-    bitwise, `agent.make_update(batch_size, update_every * updates_per_step)` called directly
-    on the trainer's initial state and that buffer with the key its seed gives:
-    `fold_in(split(key(seed), 3)[2], 0)` (init, acting and update keys; update call 0)."""
-    cfg = trainer.cfg
-    initial = trainer.state  # with `overlap` (the default) the update does not donate it
+def record_first_update(trainer) -> dict:
+    """Wrap the trainer's jitted update call so that its first call is kept: the state and
+    key it got, the replay buffer (a copy: the next insert donates it) and the state it gave."""
+    update, first = trainer._update, {}
+
+    def recording(state, replay, key):
+        new_state, metrics = update(state, replay, key)
+        if not first:
+            replay_copy = jax.tree.map(jnp.copy, replay)
+            first.update(state=state, replay=replay_copy, key=key, new_state=new_state)
+        return new_state, metrics
+
+    trainer._update = recording
+    return first
+
+
+def assert_first_update_is_the_agents(cfg, initial, first: dict, agent) -> None:
+    """The trainer's first update call (after the prefill and the first chunk's insert: on its
+    initial state) equals, bitwise, `agent.make_update(batch_size, update_every *
+    updates_per_step)` called directly on the trainer's initial state and that buffer with the
+    key its seed gives: `fold_in(split(key(seed), 3)[2], 0)` (init, acting and update keys;
+    update call 0)."""
     shape = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)
     own = jax.eval_shape(functools.partial(agent.init, num_tasks=3), jax.random.key(0))
     assert shape(initial) == shape(own)  # the trainer built this agent's networks
-    assert cfg.overlap and trainer.update_calls == 0
-    trainer.prefill()
-    trainer.train_chunk()
-    trainer.fetch_updates()
-    assert trainer.update_calls == 1
-    np.testing.assert_array_equal(trainer.replay.size, [cfg.prefill + cfg.update_every] * 3)
+    assert cfg.overlap and first["state"] is initial  # (with overlap it is not donated)
+    np.testing.assert_array_equal(first["replay"].size, [cfg.prefill + cfg.update_every] * 3)
     key = jax.random.fold_in(jax.random.split(jax.random.key(cfg.seed), 3)[2], 0)
+    np.testing.assert_array_equal(host(first["key"]), host(key))
     update = agent.make_update(cfg.sac.batch_size, cfg.update_every * cfg.updates_per_step)
-    expected, _ = jax.jit(update)(initial, trainer.replay, key)
+    expected, _ = jax.jit(update)(initial, first["replay"], key)
     assert int(expected.steps) == 4  # update_every=4 steps, one per env step
-    leaves = jax.tree_util.tree_leaves_with_path(trainer.state)
-    assert jax.tree.structure(trainer.state) == jax.tree.structure(expected)
+    leaves = jax.tree_util.tree_leaves_with_path(first["new_state"])
+    assert jax.tree.structure(first["new_state"]) == jax.tree.structure(expected)
     for (path, x), y in zip(leaves, jax.tree.leaves(expected)):
         np.testing.assert_array_equal(host(x), host(y), err_msg=jax.tree_util.keystr(path))
 

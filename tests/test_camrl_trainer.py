@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 
 import numpy as np
@@ -15,50 +16,44 @@ from camrl_jax.train import train
 
 
 def camrl_config(**camrl_changes):
-    camrl = CAMRLConfig(**{"warmup_epochs": 1, "fw_iters": 3, **camrl_changes})
-    return tiny_train_config(algo="camrl", camrl=camrl, steps_per_epoch=4, update_every=2)
+    """Epochs of K = 2 steps per task in one chunk, prefill of one batch, 2 Frank-Wolfe steps."""
+    camrl = CAMRLConfig(**{"warmup_epochs": 1, "fw_iters": 2, **camrl_changes})
+    return tiny_train_config(
+        algo="camrl", camrl=camrl, steps_per_epoch=2, update_every=2, prefill=8
+    )
 
 
 class StepCounter(FakeTaskEnv):
-    """Counts steps per task; full steps can be forbidden (curriculum trains one env)."""
+    """Reports each epoch's training steps in the run's records (`epoch_metrics`): per task,
+    and how many were full steps (every env at once). Evaluation steps are not counted."""
 
     def __init__(self, **kw):
         super().__init__(**kw)
-        self.task_steps = np.zeros(self.num_tasks, int)
-        self.forbid_full_step = False
+        self.task_steps, self.full_steps = np.zeros(self.num_tasks, int), 0
+        self.evaluating = False
+
+    @contextlib.contextmanager
+    def evaluation(self):
+        self.evaluating = True
+        try:
+            yield
+        finally:
+            self.evaluating = False
 
     def step(self, actions):
-        assert not self.forbid_full_step, "curriculum mode stepped every environment"
-        self.task_steps += 1
+        if not self.evaluating:
+            self.task_steps, self.full_steps = self.task_steps + 1, self.full_steps + 1
         return super().step(actions)
 
     def step_task(self, t, action):
-        self.task_steps[t] += 1
+        if not self.evaluating:
+            self.task_steps[t] += 1
         return super().step_task(t, action)
 
-
-def test_curriculum_epoch_trains_each_task_alone_for_k_steps():
-    """(With the embedding similarity; the end-to-end run below uses the critic cosine.)"""
-    env = StepCounter()
-    config = camrl_config(always_curriculum=True, similarity="embedding")
-    trainer = CAMRLTrainer(config, env=env)
-    trainer.prefill()
-    env.task_steps[:] = 0
-    env.forbid_full_step = True
-    record = trainer.curriculum_epoch()
-    np.testing.assert_array_equal(env.task_steps, trainer.cfg.steps_per_epoch)
-    assert sorted(record["order"]) == [0, 1, 2]
-    assert record["mode"] == "curriculum" and len(record["positions"]) == 3
-    assert np.isfinite(record["actor_loss"]).all() and len(record["critic_loss"]) == 3
-
-
-def test_single_task_transitions_chain_obs_to_next_obs():
-    trainer = CAMRLTrainer(camrl_config(), env=FakeTaskEnv(horizon=50))
-    batch = trainer.collect_task(1, 5)
-    assert batch.obs.shape == (5, 5) and batch.action.shape == (5, 2)
-    np.testing.assert_allclose(batch.next_obs[:-1], batch.obs[1:])
-    assert not np.allclose(batch.obs[0], batch.obs[1])
-    np.testing.assert_allclose(trainer.obs[1], batch.next_obs[-1])
+    def epoch_metrics(self):
+        counts = {"task_steps": self.task_steps.tolist(), "full_steps": self.full_steps}
+        self.task_steps, self.full_steps = np.zeros(self.num_tasks, int), 0
+        return counts
 
 
 def deterministic_return(trainer, env, policy, target):
@@ -77,11 +72,32 @@ def deterministic_return(trainer, env, policy, target):
 
 def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path):
     """Three epochs, seed 0: the warm-up epoch, then the mode drawn from `u < I_mul` (SPEC
-    sections 2, 3): seed 0's first two draws give a parallel and then a curriculum epoch."""
-    cfg = camrl_config().replace(out=str(tmp_path / "run"), epochs=3)
-    trainer = CAMRLTrainer(cfg, env=FakeTaskEnv())
+    sections 2, 3): seed 0's first two draws give a parallel and then a curriculum epoch. With
+    the embedding similarity (the critic cosine: the jitted run below, test_curriculum). Then,
+    on the same trainer, a mutual evaluation mid-episode and one task's transitions."""
+    cfg = camrl_config(similarity="embedding").replace(out=str(tmp_path / "run"), epochs=3)
+    K = cfg.steps_per_epoch
+    trainer = CAMRLTrainer(cfg, env=StepCounter())
     try:
         run_dir = trainer.run(tmp_path / "run")
+        # SPEC section 7: a mutual evaluation restores the evaluated tasks' env state,
+        # observations and running episode statistics. After the run (8 + 3 * 2 steps) every
+        # task is 2 steps into its 6-step episode; the pairs' episodes run to the time limit.
+        before = (trainer.env.get_state(), trainer.obs.copy(), list(trainer.stats.running))
+        assert before[0]["t"] == [2, 2, 2]  # mid-episode: a missing restore would show
+        record = trainer.mutual_evaluation()
+        assert record["mutual_eval_steps"] == 3 * 2 * 6  # every episode ran to its time limit
+        state, obs, running = trainer.env.get_state(), trainer.obs, list(trainer.stats.running)
+        assert state["obs"] == before[0]["obs"] and state["t"] == before[0]["t"]
+        np.testing.assert_array_equal(obs, before[1])
+        assert running == before[2]
+        # one task's transitions (3 steps, before its time limit) chain obs to next_obs, and
+        # its current observation moves on
+        batch = trainer.collect_task(1, 3)
+        assert batch.obs.shape == (3, 5) and batch.action.shape == (3, 2)
+        np.testing.assert_allclose(batch.next_obs[:-1], batch.obs[1:])
+        assert not np.allclose(batch.obs[0], batch.obs[1])
+        np.testing.assert_allclose(trainer.obs[1], batch.next_obs[-1])
     finally:
         trainer.close()
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
@@ -92,6 +108,10 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
         for r in records[1:]
     ]
     assert [r["mode"] for r in records] == expected == ["parallel", "parallel", "curriculum"]
+    # the training steps: parallel epochs step every env together K times (epoch 0 after the
+    # prefill's), the curriculum epoch trains each task alone for K steps
+    assert [r["full_steps"] for r in records] == [cfg.prefill + K, K, 0]
+    assert [r["task_steps"] for r in records] == [[cfg.prefill + K] * 3, [K] * 3, [K] * 3]
     # I_mul = mean of its terms; term (i) = exp(-n / a); at epoch 0 the histories are empty,
     # so z = 0 (term (ii) = 1) and no task has a return (term (iii) = 0)
     a, b = cfg.camrl.a, cfg.camrl.b
@@ -117,7 +137,8 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
     off = B - np.eye(3)
     assert not np.allclose(off, 0.0)
     assert (off >= -1e-7).all() and (off.sum(axis=1) <= cfg.camrl.radius + 1e-6).all()
-    assert sorted(last["order"]) == [0, 1, 2]
+    assert sorted(last["order"]) == [0, 1, 2] and len(last["positions"]) == 3
+    assert np.isfinite(last["actor_loss"]).all() and len(last["critic_loss"]) == 3
     for position in last["positions"]:
         assert len(position["terms"]) == 6 and len(position["lambdas"]) == 6
         assert len(position["gaps"]) == cfg.camrl.fw_iters
@@ -148,8 +169,9 @@ def test_prior_mt10_needs_its_tasks():
 
 
 def test_position_step_compiles_once_over_a_real_run():
-    """Jitted run: curriculum epochs separated by parallel ones and mutual evaluations keep
-    one compilation of the position step (its inputs keep their shapes and shardings)."""
+    """Jitted run with the critic cosine: after the parallel warm-up epoch, two curriculum
+    epochs with mutual evaluations keep one compilation of the position step (its inputs keep
+    their shapes and shardings)."""
     import jax
 
     with jax.disable_jit(False):
@@ -158,22 +180,6 @@ def test_position_step_compiles_once_over_a_real_run():
         for epoch in range(3):
             trainer.train_epoch(epoch)
         assert trainer._position.trace_counter.n == 1 and trainer._position._cache_size() == 1
-
-
-def test_mutual_evaluation_leaves_the_training_episodes_bit_identical():
-    """SPEC section 7: the evaluated tasks' env state, observations and running episode
-    statistics are restored after the pairs' episodes."""
-    env = FakeTaskEnv(horizon=50)
-    trainer = CAMRLTrainer(camrl_config(), env=env)
-    trainer.prefill()
-    trainer.parallel_epoch()  # mid-episode: 4 steps into 50-step episodes
-    before = (env.get_state(), trainer.obs.copy(), list(trainer.stats.running))
-    record = trainer.mutual_evaluation()
-    assert record["mutual_eval_steps"] == 3 * 2 * 50  # every episode ran to its time limit
-    state, obs, running = env.get_state(), trainer.obs, list(trainer.stats.running)
-    assert state["obs"] == before[0]["obs"] and state["t"] == before[0]["t"]
-    np.testing.assert_array_equal(obs, before[1])
-    assert running == before[2]
 
 
 def test_single_task_camrl_is_sac_record_for_record(tmp_path):

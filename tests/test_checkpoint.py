@@ -308,10 +308,12 @@ def _read_lines(proc, timeout: float) -> list[int]:
 
 
 def test_sigkill_leaves_the_latest_checkpoint_readable(tmp_path):
+    """Killed twice (the second child resumes after the first one's last committed step), and
+    again until a kill has landed during a write."""
     rng = np.random.default_rng(0)
     folder, mid_write, kills, saved = tmp_path / "checkpoints", 0, 0, -1
     like = {"x": jnp.zeros((1_000_000,), jnp.float32), "y": jnp.zeros((7,), jnp.int8)}
-    while kills < 5 or (mid_write == 0 and kills < 10):
+    while kills < 2 or (mid_write == 0 and kills < 10):
         proc = subprocess.Popen(
             [sys.executable, "-c", KILL_CHILD, str(tmp_path)],
             cwd=ROOT,

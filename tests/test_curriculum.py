@@ -34,14 +34,14 @@ def setup():
     return sac, agents, camrl
 
 
-def run_positions(cfg, sac, agents, camrl):
-    step = make_position_step(cfg, has_prior=False)
+def run_positions(step, agents, camrl, policy_loss=(-1.0, -3.0, -2.0)):
+    """One curriculum epoch's positions with the position `step`, by hand."""
     trained, order, records = np.zeros(T, bool), [], []
     for _ in range(T):
         camrl, rec, omega_inputs = step(
             camrl,
             agents,
-            jnp.array([-1.0, -3.0, -2.0]),
+            jnp.asarray(policy_loss),
             jnp.zeros(T),
             jnp.asarray(trained),
             jnp.asarray(~trained),
@@ -55,10 +55,14 @@ def run_positions(cfg, sac, agents, camrl):
     return camrl, order, records, omega_inputs
 
 
-def test_positions_visit_every_task_once_and_keep_b_feasible():
-    cfg = CAMRLConfig(fw_iters=5)
-    sac, agents, camrl = setup()
-    camrl, order, records, _ = run_positions(cfg, sac, agents, camrl)
+def test_positions_visit_every_task_once_and_the_task_step_updates_only_the_chosen_task():
+    """One epoch of positions (B feasible, records), then G regularised updates of the last
+    chosen task; jitted, also one compilation of the position step over two epochs."""
+    cfg = CAMRLConfig(fw_iters=2)
+    _, agents, camrl = setup()
+    step = make_position_step(cfg, has_prior=False)
+    camrl, order, records, omega_inputs = run_positions(step, agents, camrl)
+    # every task once; B keeps a unit diagonal and feasible rows, and moved off the identity
     assert sorted(order) == [0, 1, 2]
     B = np.asarray(camrl.transfer)
     np.testing.assert_array_equal(np.diag(B), 1.0)
@@ -66,32 +70,38 @@ def test_positions_visit_every_task_once_and_keep_b_feasible():
     assert (off >= -1e-7).all() and (off.sum(axis=1) <= cfg.radius + 1e-6).all()
     assert not np.allclose(B, np.eye(T))
     for rec in records:
-        assert rec.gaps.shape == (5,) and rec.values.shape == (5,) and rec.terms.shape == (6,)
+        assert rec.gaps.shape == (2,) and rec.values.shape == (2,) and rec.terms.shape == (6,)
         assert float(rec.lambdas[5]) == 0.0  # no prior
         assert (np.asarray(rec.gaps) >= -1e-6).all()
     assert int(camrl.term_stats.count[0]) == T  # one record per position
 
-
-@pytest.mark.jitted
-def test_position_step_compiles_once_across_positions_and_epochs():
-    with jax.disable_jit(False):
-        _, agents, camrl = setup()
-        cfg = CAMRLConfig(fw_iters=3)
-        step = make_position_step(cfg, has_prior=False)
-        for epoch in range(2):
-            trained = np.zeros(T, bool)
-            for _ in range(T):
-                camrl, rec, _ = step(
-                    camrl,
-                    agents,
-                    jnp.full(T, -1.0 - epoch),
-                    jnp.zeros(T),
-                    jnp.asarray(trained),
-                    jnp.asarray(~trained),
-                    jnp.zeros((1, OBS)),
-                )
-                trained[int(rec.task)] = True
+    # jitted: a second epoch (other losses, the updated state) reuses the one compilation
+    if not jax.config.jax_disable_jit:
+        run_positions(step, agents, camrl, policy_loss=(-2.0, -2.0, -2.0))
         assert step.trace_counter.n == 1 and step._cache_size() == 1
+
+    # the task step: G = 2 regularised updates of the chosen task alone
+    sac_reg = make_sac(TINY_SAC, OBS, ACT, regulariser=make_regulariser(CAMRLConfig()))
+    data = rb.Transition(
+        jnp.ones((T, 16, OBS)),
+        jnp.zeros((T, 16, ACT)),
+        jnp.ones((T, 16)),
+        jnp.ones((T, 16, OBS)),
+        jnp.zeros((T, 16)),
+    )
+    replay = rb.insert(rb.init_replay(T, 16, OBS, ACT), data)
+    task = omega_inputs.task
+    before = jax.device_get(agents)
+    task_step = make_task_step(sac_reg, batch_size=8, num_updates=2)
+    after, metrics = task_step(agents, replay, task, jax.random.key(1), omega_inputs)
+    t = int(task)
+    for old, new in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+        for other in set(range(T)) - {t}:
+            np.testing.assert_array_equal(new[other], old[other])
+    kernel = lambda s: s.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
+    assert not np.allclose(kernel(after)[t], kernel(before)[t])
+    assert float(metrics["regulariser"]) != 0.0 and np.isfinite(metrics["actor_loss"])
+    assert int(after.steps[t]) == 2 and int(after.steps[(t + 1) % T]) == 0
 
 
 def test_lambdas_fallback_kendall_and_ablation_zeros():
@@ -109,33 +119,6 @@ def test_lambdas_fallback_kendall_and_ablation_zeros():
     ablated = position_lambdas(stats, CAMRLConfig(zero_lambdas=(2, 3, 4)), True)
     np.testing.assert_allclose(ablated[2:5], 0.0)
     np.testing.assert_allclose(np.asarray(ablated)[[0, 1, 5]], expected[[0, 1, 5]], rtol=1e-5)
-
-
-def test_task_step_updates_only_the_chosen_task():
-    cfg = CAMRLConfig()
-    sac, agents, camrl = setup()
-    *_, omega_inputs = run_positions(CAMRLConfig(fw_iters=2), sac, agents, camrl)
-    sac_reg = make_sac(TINY_SAC, OBS, ACT, regulariser=make_regulariser(cfg))
-    data = rb.Transition(
-        jnp.ones((T, 16, OBS)),
-        jnp.zeros((T, 16, ACT)),
-        jnp.ones((T, 16)),
-        jnp.ones((T, 16, OBS)),
-        jnp.zeros((T, 16)),
-    )
-    replay = rb.insert(rb.init_replay(T, 16, OBS, ACT), data)
-    task = omega_inputs.task
-    before = jax.device_get(agents)
-    step = make_task_step(sac_reg, batch_size=8, num_updates=2)
-    after, metrics = step(agents, replay, task, jax.random.key(1), omega_inputs)
-    t = int(task)
-    for old, new in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
-        for other in set(range(T)) - {t}:
-            np.testing.assert_array_equal(new[other], old[other])
-    kernel = lambda s: s.actor_params["params"]["MLP_0"]["Dense_0"]["kernel"]
-    assert not np.allclose(kernel(after)[t], kernel(before)[t])
-    assert float(metrics["regulariser"]) != 0.0 and np.isfinite(metrics["actor_loss"])
-    assert int(after.steps[t]) == 2 and int(after.steps[(t + 1) % T]) == 0
 
 
 def first_position_inputs(agents, task: int, lambdas) -> OmegaInputs:

@@ -1,38 +1,63 @@
-"""The on-device epoch (Brax) against the host-driven one: same state in, same parameters out.
+"""The on-device loop against the host-driven one: same state in, same parameters out.
 
-Runs jitted even under JAX_DISABLE_JIT=1: brax unrolls its physics substeps in Python when jit
-is disabled, which makes one eager step take about 10 s (see tests/test_envs_brax.py). The
-cheetah-vel env has a 3-step episode so that auto-resets happen inside the epoch.
+The equality tests run on `fake_device_env` (a tiny pure-JAX `DeviceEnv` behind `BraxTaskEnv`,
+3-step episodes and task 0 terminating, so auto-resets happen inside an epoch): the on-device
+code is the same for any pure `device_env`, and this one costs neither Brax's compilation nor
+its eager steps (~10 s each). One test keeps a real Brax env (cheetah-vel): the trainer
+choice.
 """
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import copy
+import json
 
 import jax
 import numpy as np
 import pytest
 from conftest import tiny_train_config
+from fake_device_env import fake_device_task_env
+from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax.camrl.trainer import CAMRLTrainer
+from camrl_jax.checkpoint import Checkpointer, abstract
 from camrl_jax.config import CAMRLConfig
 from camrl_jax.device_train import OnDeviceCAMRLTrainer, OnDeviceTrainer
-from camrl_jax.envs.brax import make_brax_env
-from camrl_jax.train import Trainer, make_trainer
-
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("brax")]  # one worker compiles Brax
+from camrl_jax.train import WALL_CLOCK_FIELDS, Trainer, make_trainer, train
 
 
 @pytest.fixture(autouse=True)
 def _jit_on():
+    """Jitted even under JAX_DISABLE_JIT=1: op by op, one host-vs-device epoch pair takes
+    minutes (the SAC updates' scans unrolled), jitted seconds."""
     with jax.disable_jit(False):
         yield
 
 
+@contextlib.contextmanager
+def counting_compiles():
+    """A Counter of the XLA compilations (by module name, e.g. `jit_epoch`) inside the block."""
+    counts = collections.Counter()
+
+    def listener(event, duration, fun_name=None, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            counts[fun_name] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield counts
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
 def cfg(**changes):
+    """`tiny_train_config` (epochs of 2 chunks of 4 steps after a prefill of 16; 3-step
+    episodes) with curriculum-only CAMRL; one config for all, so that the tests share their
+    compilations (`make test`'s compilation cache)."""
     camrl = CAMRLConfig(warmup_epochs=0, always_curriculum=True, fw_iters=2, mutual_pairs=0)
-    base = dict(tasks="cheetah-vel", steps_per_epoch=4, update_every=2, prefill=8, camrl=camrl)
-    return tiny_train_config(**{**base, **changes})
+    return tiny_train_config(**{"camrl": camrl, "overlap": False, **changes})
 
 
 def assert_close(a, b):
@@ -49,8 +74,8 @@ def host_copy(x) -> np.ndarray:
 def pair(host_cls, device_cls, config):
     """A host-driven and an on-device trainer; the host one starts from the device one's
     prefilled buffer and env state (their prefills draw random actions differently)."""
-    device = device_cls(config, make_brax_env("cheetah-vel", seed=0, episode_length=3))
-    host = host_cls(config, make_brax_env("cheetah-vel", seed=0, episode_length=3))
+    device = device_cls(config, fake_device_task_env())
+    host = host_cls(config, fake_device_task_env())
     device.prefill()
     host.replay = jax.tree.map(lambda x: x.copy(), device.replay)
     host.env.env_state = jax.tree.map(lambda x: x.copy(), device.env.env_state)
@@ -63,8 +88,12 @@ def pair(host_cls, device_cls, config):
 
 def test_on_device_parallel_epoch_equals_the_host_driven_epoch():
     # The on-device epoch acts with the newest parameters, as the host loop without overlap.
-    host, device = pair(Trainer, OnDeviceTrainer, cfg(algo="sac", overlap=False))
+    host, device = pair(Trainer, OnDeviceTrainer, cfg(algo="sac"))
     rec_host, rec_device = host.train_epoch(0), device.train_epoch(0)
+    # the epoch (rows 16..23) crossed episode ends: task 0 terminated, tasks 1, 2 truncated
+    data = device.replay.data
+    assert data.terminal[0, 16:24].any() and not data.terminal[1:, 16:24].any()
+    assert (data.obs[1:, 17:24] != data.next_obs[1:, 16:23]).any(-1).any(-1).all()
     assert_close(host.state, device.state)
     assert_close(host.replay, device.replay)
     assert_close(host.env.env_state.obs, device.env.env_state.obs)
@@ -83,11 +112,29 @@ def test_on_device_curriculum_epoch_equals_the_host_driven_epoch():
     np.testing.assert_allclose(rec_host["train_return"], rec_device["train_return"], rtol=2e-4)
 
 
+@pytest.mark.slow
+@pytest.mark.xdist_group("brax")  # one worker compiles Brax
 def test_brax_suites_train_on_device_by_default():
+    """The one real-Brax check here: the trainer choice, and brax's env state (its physics
+    state too) split over the task mesh. That brax's step runs as the loop's `lax.scan` body
+    is checked in tests/test_envs_brax.py (its shape test); everything else of the loop is the
+    same for any pure `device_env`, tested above on the fake one."""
+    from camrl_jax.envs.brax import make_brax_env
+
     env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
     trainer = make_trainer(cfg(algo="sac"), env)
-    assert isinstance(trainer, OnDeviceTrainer)
+    assert type(trainer) is OnDeviceTrainer
+    split = NamedSharding(trainer.mesh, PartitionSpec("tasks"))
+    leaves = jax.tree.leaves(trainer.env.env_state)
+    assert len(leaves) > 4 and all(x.sharding == split for x in leaves)
     assert type(make_trainer(cfg(algo="sac", on_device=False), env)) is Trainer
+
+
+def test_pure_jax_envs_train_on_device_by_default():
+    env = fake_device_task_env()
+    assert type(make_trainer(cfg(algo="sac"), env)) is OnDeviceTrainer
+    assert type(make_trainer(cfg(algo="camrl"), env)) is OnDeviceCAMRLTrainer
+    assert type(make_trainer(cfg(algo="camrl", on_device=False), env)) is CAMRLTrainer
 
 
 def test_on_device_evaluation_equals_the_host_evaluation_and_leaves_training_alone():
@@ -97,10 +144,68 @@ def test_on_device_evaluation_equals_the_host_evaluation_and_leaves_training_alo
     on_host = host.evaluate(2)
     for a, b in zip(on_device, on_host):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
-    assert on_device[0].shape == (10,) and np.isfinite(on_device[0]).all()
+    assert on_device[0].shape == (3,) and np.isfinite(on_device[0]).all()
     # the training episodes continue where they were, with the same reset key
     np.testing.assert_array_equal(jax.random.key_data(device.env._key), jax.random.key_data(key))
     for x, y in zip(jax.tree.leaves(device.env.env_state), jax.tree.leaves(state)):
         np.testing.assert_array_equal(host_copy(x), y)
     np.testing.assert_array_equal(jax.random.key_data(host.env._key), jax.random.key_data(key))
     np.testing.assert_allclose(host.obs, state.obs, rtol=1e-6)
+
+
+def records(run_dir) -> list[dict]:
+    """`metrics.jsonl` without the fields that differ between identical runs."""
+    lines = (run_dir / "metrics.jsonl").read_text().splitlines()
+    return [
+        {k: v for k, v in json.loads(line).items() if k not in WALL_CLOCK_FIELDS} for line in lines
+    ]
+
+
+def final_arrays(run_dir, config) -> dict:
+    """The arrays of the run's last checkpoint, as numpy."""
+    trainer = make_trainer(config, fake_device_task_env())
+    with Checkpointer(run_dir) as checkpointer:
+        arrays, _ = checkpointer.restore(None, abstract(trainer.checkpoint_arrays()))
+    return jax.tree.map(np.asarray, arrays)
+
+
+def test_on_device_camrl_run_switches_mode_and_resumes_exactly(tmp_path, capsys):
+    """CAMRL on device: 2 parallel warm-up epochs, then curriculum epochs, each with mutual
+    evaluation and an evaluation. A run stopped after the warm-up and resumed equals the
+    uninterrupted one (records, bitwise final arrays), and each on-device function compiles
+    once per run. Jitted: a compile count needs jit, and the test compares two runs, not a
+    jitted function with its reference. Every evaluation is of 1 episode (`eval_episodes` =
+    `final_eval_episodes`), so the short run's last epoch logs what the long run's epoch 1
+    does."""
+    camrl = CAMRLConfig(
+        warmup_epochs=2, always_curriculum=True, fw_iters=2, mutual_pairs=1, mutual_horizon=4
+    )
+    run = lambda out, epochs: cfg(
+        algo="camrl", camrl=camrl, out=str(out), epochs=epochs, replay_capacity=32
+    )
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    with counting_compiles() as compiles:
+        train(run(whole, 4), fake_device_task_env())
+    train(run(parts, 2), fake_device_task_env())
+    train(run(parts, 4), fake_device_task_env())  # the same OUT: resumes
+    assert f"resuming {parts} after epoch 2" in capsys.readouterr().err
+    got = records(whole)
+    assert [r["mode"] for r in got] == ["parallel"] * 2 + ["curriculum"] * 2
+    assert all(len(r["mutual_pairs"]) == 1 and r["eval_episodes"] == 1 for r in got)
+    assert records(parts) == got
+    final = final_arrays(whole, run(whole, 4))
+    # 16 + 4 * 8 steps per task: the buffer wrapped
+    assert final["replay"].size.tolist() == [32] * 3 and final["replay"].pointer[0] == 16
+    assert_bitwise_equal(final, final_arrays(parts, run(parts, 4)))
+    # 4 prefill chunks, 2 epochs, 6 positions and 4 evaluations: one compilation each
+    for name in ("random_chunk", "epoch", "train_task", "_evaluate_impl"):
+        assert compiles[f"jit({name})"] == 1, name
+
+
+def assert_bitwise_equal(a, b) -> None:
+    leaves_a = jax.tree_util.tree_leaves_with_path(a)
+    leaves_b = jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b)
+    for (path, x), y in zip(leaves_a, leaves_b):
+        assert x.dtype == y.dtype and x.shape == y.shape, jax.tree_util.keystr(path)
+        assert np.array_equal(x, y, equal_nan=True), jax.tree_util.keystr(path)

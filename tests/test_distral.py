@@ -13,6 +13,7 @@ import optax
 import pytest
 from conftest import TINY_SAC, task
 from jax.sharding import PartitionSpec
+from test_shared_sac import filled, np_mlp, random_state
 
 from camrl_jax import replay as rb
 from camrl_jax.baselines.distral import (
@@ -26,12 +27,13 @@ from camrl_jax.baselines.distral import (
     regularised_value,
 )
 from camrl_jax.config import DistralConfig
-from camrl_jax.nets import make_networks, sample_tanh_gaussian, tanh_gaussian_log_prob
+from camrl_jax.nets import sample_tanh_gaussian, tanh_gaussian_log_prob
 from camrl_jax.sharding import task_mesh
 
 T, OBS, B = 3, 5, 8
-# Networks: TINY_SAC, one common initialisation of all tasks (an independent one costs many
-# eager random ops under JAX_DISABLE_JIT); the vmap test makes the tasks' parameters distinct.
+# Networks: TINY_SAC; continuous, one common initialisation of all tasks (an independent one
+# costs many eager random ops under JAX_DISABLE_JIT); discrete, random parameters distinct per
+# task (`initial_state`).
 # Large Distral coefficients, so the pi_0 and entropy terms are far from negligible:
 DCFG = DistralConfig(alpha=0.5, inv_beta=0.2, lr=1e-3)
 C_ENT, C_0 = 0.2, 0.1
@@ -71,9 +73,19 @@ UPDATE = {discrete: jax.jit(f.update) for discrete, f in FUNCTIONS.items()}
 
 @functools.cache
 def initial_state(discrete):
-    """`init(key 0, T, masks)` jitted: one compile rather than many eager random ops."""
-    init = jax.jit(FUNCTIONS[discrete].init, static_argnums=1)
-    return init(jax.random.key(0), T, MASKS if discrete else None)
+    """Continuous: `init(key 0, T)` jitted (op by op in an `[eager]` variant; its common
+    initialisation is checked below). Discrete: a state of `init`'s shapes (`eval_shape`: traced,
+    not run) with numpy-drawn parameters, distinct per task, the optimisers' moments zero (their
+    initial value) and `MASKS` (a real `init` runs its random initialisers op by op)."""
+    if not discrete:
+        return jax.jit(FUNCTIONS[False].init, static_argnums=1)(jax.random.key(0), T)
+    init = functools.partial(FUNCTIONS[True].init, num_tasks=T, action_mask=MASKS)
+    shapes = jax.eval_shape(init, jax.random.key(0))
+    tasks = random_state(shapes.tasks).replace(action_mask=jnp.asarray(MASKS))
+    distilled = filled(shapes.distilled, seed=3, scale=0.0)
+    return shapes.replace(
+        tasks=tasks, distilled=distilled.replace(params=filled(shapes.distilled.params, seed=4))
+    )
 
 
 def numpy_discrete_losses(logits, logits_0, q_next, q_now, q_taken, reward, terminal, mask):
@@ -145,137 +157,25 @@ def test_discrete_losses_on_a_hand_computed_example():
     np.testing.assert_allclose(value[1], v1, rtol=1e-5)
 
 
-@pytest.mark.pure
-def test_discrete_update_matches_the_formulas_on_network_outputs():
-    """`task_update`'s metrics and pi_0's distillation loss equal the numpy formulas applied to
-    the networks' outputs (the actor loss after this step's critic update)."""
-    nets = make_networks(4, TINY_SAC.hidden, discrete=True)
-    state = initial_state(True)
-    batch = random_batch(1, True)
-    keys = jax.random.split(jax.random.key(2), T)
-    new, metrics = UPDATE[True](state, batch, keys)
-    pi0 = state.distilled.params
-    for t in (0, 1, 2):
-        old, one, b = task(state.tasks, t), task(new.tasks, t), task(batch, t)
-        both = jnp.stack([b.obs, b.next_obs])
-        q_taken = nets.critic.apply(old.critic_params, b.obs)[:, jnp.arange(B), b.action]
-        expected = numpy_discrete_losses(
-            np.asarray(nets.actor.apply(old.actor_params, both)),
-            np.asarray(nets.actor.apply(pi0, both)),
-            np.asarray(nets.critic.apply(old.target_critic_params, b.next_obs)),
-            np.asarray(nets.critic.apply(one.critic_params, b.obs)),
-            np.asarray(q_taken),
-            np.asarray(b.reward),
-            np.asarray(b.terminal),
-            MASKS[t],
-        )
-        for name, value in expected.items():
-            np.testing.assert_allclose(metrics[name][t], value, rtol=2e-5, atol=1e-6)
-        np.testing.assert_allclose(metrics["q_mean"][t], jnp.mean(q_taken), rtol=1e-5)
+def np_actor(params, obs, discrete):
+    """The actor written out (float64): logits, or the mean and clamped log-std."""
+    out = np_mlp(params["params"]["MLP_0"], obs)
+    if discrete:
+        return out
+    return out[..., : ACT_DIM[False]], np.clip(out[..., ACT_DIM[False] :], -20.0, 2.0)
 
 
-@pytest.mark.pure
-def test_tanh_gaussian_log_prob_of_a_given_action():
-    mean = jnp.array([[0.3, -0.5], [1.0, 0.0]])
-    log_std = jnp.array([[-0.2, 0.1], [-1.0, 0.5]])
-    action, log_prob = jax.jit(sample_tanh_gaussian)(mean, log_std, jax.random.key(0))
-    log_prob_of = jax.jit(tanh_gaussian_log_prob)
-    np.testing.assert_allclose(log_prob_of(mean, log_std, action), log_prob, rtol=1e-4, atol=1e-4)
-    on_bounds = log_prob_of(mean, log_std, jnp.array([[1.0, -1.0], [1.0, 0.2]]))
-    assert np.isfinite(on_bounds).all()
+def np_critic(params, obs, action=None):
+    """The twin critic written out, each twin from its own slice: `[2, B]` or `[2, B, A]`."""
+    x = obs if action is None else np.concatenate([obs, action], -1)
+    twins = params["params"]["VmapQNetwork_0"]["MLP_0"]
+    q = np.stack([np_mlp(task(twins, k), x) for k in range(2)])
+    return q if action is None else q[..., 0]
 
 
-def continuous_log_density(mean, log_std, action):
-    """`log tanh-N(a; mean, std)` written out: Gaussian at `atanh(a)` minus `log(1 - a^2)`."""
-    u, std = jnp.arctanh(action), jnp.exp(log_std)
-    gauss = -0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
-    return jnp.sum(gauss - jnp.log(1 - action**2), axis=-1)
-
-
-@pytest.mark.pure
-def test_continuous_losses_match_a_formula_from_the_networks():
-    """Tanh-Gaussian: one reparameterised sample per state, the density of a squashed action
-    written out (Gaussian at `atanh(a)` minus `log(1 - a^2)`); the actor loss after this step's
-    critic update; distillation on the actions the actor loss drew."""
-    act_dim = 2
-    nets = make_networks(act_dim, TINY_SAC.hidden)
-    state = initial_state(False)
-    batch = random_batch(1, False)
-    keys = jax.random.split(jax.random.key(2), T)
-    new, metrics = UPDATE[False](state, batch, keys)
-    pi0 = state.distilled.params
-    for t in (0, 2):
-        old, one, b = task(state.tasks, t), task(new.tasks, t), task(batch, t)
-        k_critic, k_actor = jax.random.split(keys[t])
-
-        def sample(params, obs, key):
-            mean, log_std = nets.actor.apply(params, obs)
-            action = jnp.tanh(mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape))
-            return action, continuous_log_density(mean, log_std, action)
-
-        a_next, log_pi_next = sample(old.actor_params, b.next_obs, k_critic)
-        log_pi0_next = continuous_log_density(*nets.actor.apply(pi0, b.next_obs), a_next)
-        q_next = nets.critic.apply(old.target_critic_params, b.next_obs, a_next).min(0)
-        value = q_next + C_0 * log_pi0_next - C_ENT * log_pi_next
-        y = b.reward + TINY_SAC.gamma * (1 - b.terminal) * value
-        q = nets.critic.apply(old.critic_params, b.obs, b.action)
-        critic_loss = jnp.sum(jnp.mean((q - y) ** 2, -1))
-
-        a, log_pi = sample(old.actor_params, b.obs, k_actor)
-        log_pi0 = continuous_log_density(*nets.actor.apply(pi0, b.obs), a)
-        q_min = nets.critic.apply(one.critic_params, b.obs, a).min(0)
-        actor_loss = jnp.mean(C_ENT * log_pi - C_0 * log_pi0 - q_min)
-        np.testing.assert_allclose(metrics["critic_loss"][t], critic_loss, rtol=1e-4)
-        np.testing.assert_allclose(metrics["actor_loss"][t], actor_loss, rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(metrics["distill_loss"][t], -jnp.mean(log_pi0), rtol=1e-4)
-        np.testing.assert_allclose(metrics["kl_to_pi0"][t], jnp.mean(log_pi - log_pi0), rtol=1e-4)
-        np.testing.assert_allclose(metrics["entropy"][t], -jnp.mean(log_pi), rtol=1e-4, atol=1e-5)
-
-
-@pytest.mark.pure
-def test_vmapped_task_update_equals_loop_and_pi0_learns_from_distillation_only():
-    """The per-task part of `update` is each task's `task_update` alone (pi_0 given); pi_0's new
-    parameters are one Adam step on the gradient of the distillation loss and nothing else.
-    Discrete, so the masks differ per task; the parameters are made distinct per task."""
-    distral, state = FUNCTIONS[True], initial_state(True)
-    scale = lambda x: x * (1.0 + 0.2 * jnp.arange(T)).reshape(-1, *[1] * (x.ndim - 1))
-    networks = ("actor_params", "critic_params", "target_critic_params")
-    tasks = state.tasks.replace(
-        **{n: jax.tree.map(scale, getattr(state.tasks, n)) for n in networks}
-    )
-    state = state.replace(tasks=tasks)
-    batch = random_batch(1, True)
-    keys = jax.random.split(jax.random.key(2), T)
-    new, metrics = UPDATE[True](state, batch, keys)
-    pi0 = state.distilled.params
-    task_update, targets = jax.jit(distral.task_update), []
-    for t in range(T):
-        single, single_metrics, target = task_update(
-            task(state.tasks, t), pi0, task(batch, t), keys[t]
-        )
-        chex.assert_trees_all_close(task(new.tasks, t), single, rtol=1e-5, atol=1e-6)
-        for name, value in single_metrics.items():
-            np.testing.assert_allclose(metrics[name][t], value, rtol=1e-5, atol=1e-6)
-        targets.append(target)
-
-    targets = jnp.stack(targets)
-    loss = lambda p: distral.distillation_losses(p, batch.obs, targets, state.tasks.action_mask)
-    (mean_loss, per_task), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(pi0)
-    np.testing.assert_allclose(metrics["distill_loss"], per_task, rtol=1e-5)
-    np.testing.assert_allclose(mean_loss, jnp.mean(per_task), rtol=1e-6)
-    assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(grads))
-    updates, _ = optax.adam(DCFG.lr).update(grads, state.distilled.opt_state)
-    adam_step = optax.apply_updates(pi0, updates)
-    chex.assert_trees_all_close(new.distilled.params, adam_step, rtol=1e-5, atol=1e-7)
-
-
-@pytest.mark.pure
-@pytest.mark.parametrize("discrete", [False, True], ids=["continuous", "discrete"])
-def test_one_update_trains_every_parameter_group_and_stays_finite(discrete):
-    """One step changes every leaf of every task's actor, critic and target critic and of pi_0,
-    keeps them finite, and reports the `[T]` metrics."""
-    state = initial_state(discrete)
-    new, metrics = UPDATE[discrete](state, random_batch(1, discrete), jax.random.split(KEY, T))
+def assert_trains_every_parameter_group(state, new, metrics):
+    """One step changed every leaf of every task's actor, critic and target critic and of
+    pi_0, kept them finite, and reported the `[T]` metrics."""
     assert set(metrics) == {
         "critic_loss",
         "actor_loss",
@@ -299,6 +199,130 @@ def test_one_update_trains_every_parameter_group_and_stays_finite(discrete):
             else:  # every task's copy of the leaf moved
                 assert all(not np.array_equal(a[t], b[t]) for t in range(T)), name
     np.testing.assert_array_equal(new.tasks.steps, 1)
+
+
+@pytest.mark.pure
+def test_discrete_update_matches_the_formulas_on_network_outputs():
+    """`task_update`'s metrics and pi_0's distillation loss equal the numpy formulas applied to
+    the networks written out (the actor loss after this step's critic update); the step
+    trains every parameter group."""
+    state = initial_state(True)
+    batch = random_batch(1, True)
+    keys = jax.random.split(jax.random.key(2), T)
+    new, metrics = UPDATE[True](state, batch, keys)
+    old_tasks, new_tasks, pi0 = jax.device_get((state.tasks, new.tasks, state.distilled.params))
+    for t in (0, 1, 2):
+        old, one, b = task(old_tasks, t), task(new_tasks, t), task(batch, t)
+        obs, next_obs = np.asarray(b.obs, np.float64), np.asarray(b.next_obs, np.float64)
+        both = np.stack([obs, next_obs])
+        q_taken = np_critic(old.critic_params, obs)[:, np.arange(B), np.asarray(b.action)]
+        expected = numpy_discrete_losses(
+            np_actor(old.actor_params, both, True),
+            np_actor(pi0, both, True),
+            np_critic(old.target_critic_params, next_obs),
+            np_critic(one.critic_params, obs),
+            q_taken,
+            np.asarray(b.reward, np.float64),
+            np.asarray(b.terminal, np.float64),
+            MASKS[t],
+        )
+        for name, value in expected.items():
+            np.testing.assert_allclose(metrics[name][t], value, rtol=2e-5, atol=1e-6)
+        np.testing.assert_allclose(metrics["q_mean"][t], np.mean(q_taken), rtol=1e-5)
+    assert_trains_every_parameter_group(state, new, metrics)
+
+
+@pytest.mark.pure
+def test_tanh_gaussian_log_prob_of_a_given_action():
+    mean = jnp.array([[0.3, -0.5], [1.0, 0.0]])
+    log_std = jnp.array([[-0.2, 0.1], [-1.0, 0.5]])
+    action, log_prob = jax.jit(sample_tanh_gaussian)(mean, log_std, jax.random.key(0))
+    log_prob_of = jax.jit(tanh_gaussian_log_prob)
+    np.testing.assert_allclose(log_prob_of(mean, log_std, action), log_prob, rtol=1e-4, atol=1e-4)
+    on_bounds = log_prob_of(mean, log_std, jnp.array([[1.0, -1.0], [1.0, 0.2]]))
+    assert np.isfinite(on_bounds).all()
+
+
+def continuous_log_density(mean, log_std, action):
+    """`log tanh-N(a; mean, std)` written out: Gaussian at `atanh(a)` minus `log(1 - a^2)`."""
+    u, std = np.arctanh(action), np.exp(log_std)
+    gauss = -0.5 * ((u - mean) / std) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+    return np.sum(gauss - np.log(1 - action**2), axis=-1)
+
+
+@pytest.mark.pure
+def test_continuous_losses_match_a_formula_from_the_networks():
+    """Tanh-Gaussian: one reparameterised sample per state, the density of a squashed action
+    written out (Gaussian at `atanh(a)` minus `log(1 - a^2)`); the actor loss after this step's
+    critic update; distillation on the actions the actor loss drew; the step trains every
+    parameter group."""
+    state = initial_state(False)
+    batch = random_batch(1, False)
+    keys = jax.random.split(jax.random.key(2), T)
+    new, metrics = UPDATE[False](state, batch, keys)
+    old_tasks, new_tasks, pi0 = jax.device_get((state.tasks, new.tasks, state.distilled.params))
+    for t in (0, 2):
+        old, one = task(old_tasks, t), task(new_tasks, t)
+        b = jax.tree.map(lambda x: np.asarray(x, np.float64), task(batch, t))
+        k_critic, k_actor = jax.random.split(keys[t])
+
+        def sample(params, obs, key):
+            mean, log_std = np_actor(params, obs, False)
+            eps = np.asarray(jax.random.normal(key, mean.shape), np.float64)
+            action = np.tanh(mean + np.exp(log_std) * eps)
+            return action, continuous_log_density(mean, log_std, action)
+
+        a_next, log_pi_next = sample(old.actor_params, b.next_obs, k_critic)
+        log_pi0_next = continuous_log_density(*np_actor(pi0, b.next_obs, False), a_next)
+        q_next = np_critic(old.target_critic_params, b.next_obs, a_next).min(0)
+        value = q_next + C_0 * log_pi0_next - C_ENT * log_pi_next
+        y = b.reward + TINY_SAC.gamma * (1 - b.terminal) * value
+        q = np_critic(old.critic_params, b.obs, b.action)
+        critic_loss = np.sum(np.mean((q - y) ** 2, -1))
+
+        a, log_pi = sample(old.actor_params, b.obs, k_actor)
+        log_pi0 = continuous_log_density(*np_actor(pi0, b.obs, False), a)
+        q_min = np_critic(one.critic_params, b.obs, a).min(0)
+        actor_loss = np.mean(C_ENT * log_pi - C_0 * log_pi0 - q_min)
+        np.testing.assert_allclose(metrics["critic_loss"][t], critic_loss, rtol=1e-4)
+        np.testing.assert_allclose(metrics["actor_loss"][t], actor_loss, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(metrics["distill_loss"][t], -np.mean(log_pi0), rtol=1e-4)
+        np.testing.assert_allclose(metrics["kl_to_pi0"][t], np.mean(log_pi - log_pi0), rtol=1e-4)
+        np.testing.assert_allclose(metrics["entropy"][t], -np.mean(log_pi), rtol=1e-4, atol=1e-5)
+    assert_trains_every_parameter_group(state, new, metrics)
+
+
+@pytest.mark.pure
+def test_vmapped_task_update_equals_loop_and_pi0_learns_from_distillation_only():
+    """The per-task part of `update` is each task's `task_update` alone (pi_0 given); pi_0's new
+    parameters are one Adam step on the gradient of the distillation loss and nothing else.
+    Discrete, so the masks differ per task; the parameters are distinct per task."""
+    distral, state = FUNCTIONS[True], initial_state(True)
+    batch = random_batch(1, True)
+    keys = jax.random.split(jax.random.key(2), T)
+    new, metrics = UPDATE[True](state, batch, keys)
+    pi0 = state.distilled.params
+    task_update, targets = jax.jit(distral.task_update), []
+    for t in range(T):
+        single, single_metrics, target = task_update(
+            task(state.tasks, t), pi0, task(batch, t), keys[t]
+        )
+        chex.assert_trees_all_close(task(new.tasks, t), single, rtol=1e-5, atol=1e-6)
+        for name, value in single_metrics.items():
+            np.testing.assert_allclose(metrics[name][t], value, rtol=1e-5, atol=1e-6)
+        targets.append(target)
+
+    targets = jnp.stack(targets)
+    loss = lambda p: distral.distillation_losses(p, batch.obs, targets, state.tasks.action_mask)
+    (mean_loss, per_task), grads = jax.jit(jax.value_and_grad(loss, has_aux=True))(pi0)
+    np.testing.assert_allclose(metrics["distill_loss"], per_task, rtol=1e-5)
+    np.testing.assert_allclose(mean_loss, jnp.mean(per_task), rtol=1e-6)
+    assert all(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(grads))
+    adam = lambda g, opt_state, p: optax.apply_updates(
+        p, optax.adam(DCFG.lr).update(g, opt_state)[0]
+    )
+    adam_step = jax.jit(adam)(grads, state.distilled.opt_state, pi0)
+    chex.assert_trees_all_close(new.distilled.params, adam_step, rtol=1e-5, atol=1e-7)
 
 
 def test_agent_make_update_equals_a_loop_of_sample_then_update():

@@ -7,14 +7,12 @@ from __future__ import annotations
 import json
 
 import gymnasium as gym
-import metaworld
 import mujoco
 import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from camrl_jax.envs import StepResult, TaskEnv, make_env, snapshot
-from camrl_jax.envs import metaworld as mw
 from camrl_jax.envs.metaworld import MetaWorldTaskEnv
 from camrl_jax.envs.minigrid import MiniGridTaskEnv
 
@@ -70,6 +68,8 @@ def _run_past_time_limit(env: MetaWorldTaskEnv, rng: np.random.Generator) -> Non
 
 @pytest.mark.slow
 def test_metaworld_sync_resume_is_exact() -> None:
+    """mt3 through its time limits, restored into a fresh env; then on mt1 the states that do
+    not fit: another task set, another task's snapshot, seed, format, garbled data."""
     rng = np.random.default_rng(0)
     with (
         make_env("mt3", seed=0, vector_strategy="sync") as a,
@@ -89,7 +89,10 @@ def test_metaworld_sync_resume_is_exact() -> None:
         assert _lockstep(a, b, rng, 20) >= 1  # task 0 reaches its time limit again
         np.testing.assert_array_equal(a.reset_task(2), b.reset_task(2))
         _lockstep(a, b, rng, 8)
-    with make_env("mt1", seed=0, vector_strategy="sync") as mt1:
+    with (
+        make_env("mt1", seed=0, vector_strategy="sync") as mt1,
+        make_env("mt1", seed=1, vector_strategy="sync") as other_seed,
+    ):
         with pytest.raises(ValueError, match=r"tasks \['reach-v3', 'drawer-close-v3'.*has \["):
             mt1.set_state(state)
         # another task's snapshot under this task's name: the env class does not fit
@@ -97,6 +100,7 @@ def test_metaworld_sync_resume_is_exact() -> None:
         state["envs"] = [json.loads(text)["envs"][1]]
         with pytest.raises(ValueError, match=r"task 0 \(reach-v3\).*SawyerDrawerClose"):
             mt1.set_state(state)
+        _assert_state_mismatches(mt1, other_seed)
 
 
 def _assert_same_simulation(env_a: gym.Env, env_b: gym.Env) -> None:
@@ -139,25 +143,22 @@ def test_metaworld_async_resume_is_exact_and_portable() -> None:
         assert _lockstep(a, c, np.random.default_rng(2), 20) >= 1
 
 
-def test_metaworld_state_mismatch() -> None:
-    with (
-        make_env("mt1", seed=0, vector_strategy="sync") as mt1,
-        make_env("mt1", seed=1, vector_strategy="sync") as other_seed,
-    ):
-        mt1.reset()
-        state = mt1.get_state()
-        with pytest.raises(ValueError, match="seed 0, this env has 1"):
-            other_seed.set_state(state)
-        with pytest.raises(ValueError, match="format"):
-            mt1.set_state({"format": "other"})
-        bad = _json_roundtrip(state)
-        bad["envs"] = ["bm90IGEgc25hcHNob3Q="]
-        with pytest.raises(ValueError, match=r"task 0 \(reach-v3\): .*zlib"):
-            mt1.set_state(bad)
-        bad["envs"] = ["not base64!"]
-        with pytest.raises(ValueError, match="base64"):
-            mt1.set_state(bad)
-        mt1.step(np.zeros((1, 4), np.float32))  # nothing changed: still usable
+def _assert_state_mismatches(mt1: MetaWorldTaskEnv, other_seed: MetaWorldTaskEnv) -> None:
+    """States of another seed, format or garbled ones raise ValueError and change nothing."""
+    mt1.reset()
+    state = mt1.get_state()
+    with pytest.raises(ValueError, match="seed 0, this env has 1"):
+        other_seed.set_state(state)
+    with pytest.raises(ValueError, match="format"):
+        mt1.set_state({"format": "other"})
+    bad = _json_roundtrip(state)
+    bad["envs"] = ["bm90IGEgc25hcHNob3Q="]
+    with pytest.raises(ValueError, match=r"task 0 \(reach-v3\): .*zlib"):
+        mt1.set_state(bad)
+    bad["envs"] = ["not base64!"]
+    with pytest.raises(ValueError, match="base64"):
+        mt1.set_state(bad)
+    mt1.step(np.zeros((1, 4), np.float32))  # nothing changed: still usable
 
 
 def test_metaworld_fake_envs_have_no_state() -> None:
@@ -170,40 +171,6 @@ def test_metaworld_fake_envs_have_no_state() -> None:
         assert env.get_state() is None
         with pytest.raises(NotImplementedError):
             env.set_state({})
-
-
-class _RecordingVectorEnv:
-    """Stands in for SyncVectorEnv: keeps the env constructors, builds nothing."""
-
-    def __init__(self, env_fns, *, autoreset_mode) -> None:
-        self.env_fns, self.unwrapped = env_fns, self
-        self.metadata = {"autoreset_mode": autoreset_mode}
-
-
-@pytest.mark.slow
-def test_mt10_built_like_make_vec(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Our MT10 constructors are those of ``gym.make_vec('Meta-World/MT10', seed=...)``
-    (metaworld's ``make_mt_envs``), argument for argument; the benchmark (~6 s to draw its
-    goals) is built once for both."""
-    seed = 5
-    benchmark = metaworld.MT10(seed=seed)
-    monkeypatch.setattr(metaworld, "MT10", lambda seed=None: benchmark)
-    monkeypatch.setattr(gym.vector, "SyncVectorEnv", _RecordingVectorEnv)
-    upstream = gym.make_vec(
-        "Meta-World/MT10", vector_strategy="sync", seed=seed, autoreset_mode=AutoresetMode.SAME_STEP
-    ).env_fns
-    mw._benchmark.cache_clear()
-    ours = mw._env_fns("mt10", seed)  # draws from the same benchmark
-    monkeypatch.undo()
-    assert len(ours) == len(upstream) == 10
-    for up, mine in zip(upstream, ours, strict=True):
-        assert (mine.func, mine.args, mine.keywords) == (up.func, up.args, up.keywords)
-    env_up, env_ours = upstream[1](), snapshot.wrap_env_fn(ours[1])()
-    with env_up, env_ours:
-        assert type(env_ours) is snapshot.SnapshotWrapper
-        np.testing.assert_array_equal(env_ours.reset()[0], env_up.reset()[0])
-        action = np.full(4, 0.5, np.float32)
-        np.testing.assert_array_equal(env_ours.step(action)[0], env_up.step(action)[0])
 
 
 def test_atari_has_no_exact_state() -> None:

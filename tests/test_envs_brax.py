@@ -5,7 +5,8 @@ over physics substeps is unrolled in Python when jit is disabled, even while tra
 one `jax.eval_shape` of a halfcheetah step takes ~15 s, one eager step ~10 s and a reset ~8 s.
 Jitted, the cost is compilation (~5-15 s per function on 2 CPU cores), so the stepping tests
 share compiled functions: one `episode_length=3` env per family (`make_device_env` is cached,
-and jits of the same function share their compilation). The shape tests only trace.
+and jits of the same function share their compilation). The shape tests only trace (marked
+`jitted`: their `[eager]` variants took ~50 s).
 """
 
 from __future__ import annotations
@@ -87,6 +88,7 @@ def _actions(env: BraxTaskEnv, seed: int = 0) -> np.ndarray:
 
 
 @pytest.mark.pure
+@pytest.mark.jitted  # runs once, jit on (see the module docstring)
 @pytest.mark.parametrize("name", ["cheetah-vel", "ant-dir"])
 def test_device_env_shapes_and_dtypes(name: str) -> None:
     num_tasks, obs_dim, act_dim = DIMS[name]
@@ -101,22 +103,35 @@ def test_device_env_shapes_and_dtypes(name: str) -> None:
     assert state.steps.shape == (num_tasks,) and state.steps.dtype == jnp.int32
     assert state.key.shape == (num_tasks,)
     assert all(x.shape[0] == num_tasks for x in jax.tree.leaves(state.pipeline_state))
-    actions = jax.ShapeDtypeStruct((num_tasks, act_dim), jnp.float32)
-    new_state, out = jax.eval_shape(dev.step, state, actions)
-    assert jax.tree.structure(new_state) == jax.tree.structure(state)
+    # Both steps as `lax.scan` bodies, as the on-device loop runs them (a carry that changed
+    # shape or dtype would fail to trace); 2 steps of the scan.
+    actions = jax.ShapeDtypeStruct((2, num_tasks, act_dim), jnp.float32)
+    scan = lambda state, actions: jax.lax.scan(dev.step, state, actions)
+    new_state, out = jax.eval_shape(scan, state, actions)
+    _assert_same_types(new_state, state)
     assert isinstance(out, DeviceStep)
-    assert out.obs.shape == out.next_obs.shape == (num_tasks, obs_dim)
+    assert out.obs.shape == out.next_obs.shape == (2, num_tasks, obs_dim)
     for field, dtype in [("reward", jnp.float32), ("terminated", bool), ("truncated", bool)]:
-        assert getattr(out, field).shape == (num_tasks,), field
+        assert getattr(out, field).shape == (2, num_tasks), field
         assert getattr(out, field).dtype == dtype, field
-    assert out.success.shape == (num_tasks,) and out.success.dtype == jnp.float32
+    assert out.success.shape == (2, num_tasks) and out.success.dtype == jnp.float32
     t = jax.ShapeDtypeStruct((), jnp.int32)  # traced task index
     state_t = jax.eval_shape(dev.reset_one, key, t)
     assert state_t.obs.shape == (obs_dim,) and state_t.steps.shape == ()
-    action = jax.ShapeDtypeStruct((act_dim,), jnp.float32)
-    new_t, out_t = jax.eval_shape(dev.step_one, state_t, t, action)
-    assert jax.tree.structure(new_t) == jax.tree.structure(state_t)
-    assert out_t.obs.shape == (obs_dim,) and out_t.reward.shape == out_t.terminated.shape == ()
+    actions_t = jax.ShapeDtypeStruct((2, act_dim), jnp.float32)
+    scan_one = lambda state, t, actions: jax.lax.scan(
+        lambda s, a: dev.step_one(s, t, a), state, actions
+    )
+    new_t, out_t = jax.eval_shape(scan_one, state_t, t, actions_t)
+    _assert_same_types(new_t, state_t)
+    assert out_t.obs.shape == (2, obs_dim) and out_t.reward.shape == out_t.terminated.shape == (2,)
+
+
+def _assert_same_types(a, b) -> None:
+    """Same tree, and every leaf of the same shape and dtype."""
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        assert (x.shape, x.dtype) == (y.shape, y.dtype)
 
 
 @pytest.mark.pure

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
-from camrl_jax.envs import TASK_SETS, StepResult, TaskEnv, UnknownTaskSetError, make_env
+from camrl_jax.envs import TASK_SETS, StepResult, TaskEnv, UnknownTaskSetError, make_env, snapshot
+from camrl_jax.envs import metaworld as mw
 from camrl_jax.envs.metaworld import MetaWorldTaskEnv
 from camrl_jax.envs.registry import get_task_set
 
@@ -156,23 +157,6 @@ def test_mt3_interface_and_env_order(mt3: MetaWorldTaskEnv) -> None:
         mt3.step(np.zeros((2, ACT_DIM)))
 
 
-def test_sync_reproducible_with_seed_zero() -> None:
-    rng_a, rng_b = np.random.default_rng(7), np.random.default_rng(7)
-    with (
-        make_env("mt3", seed=0, vector_strategy="sync") as a,
-        make_env("mt3", seed=0, vector_strategy="sync") as b,
-    ):
-        np.testing.assert_array_equal(a.reset(), b.reset())
-        for _ in range(20):
-            _assert_equal_results(a.step(a.random_actions(rng_a)), b.step(b.random_actions(rng_b)))
-        act = np.full(ACT_DIM, 0.5, np.float32)
-        _assert_equal_results(a.step_task(2, act), b.step_task(2, act))
-        np.testing.assert_array_equal(a.reset_task(0), b.reset_task(0))
-        goal_seed0 = a.reset()[0, 36:39]
-    with make_env("mt1", seed=1, vector_strategy="sync") as c:
-        assert not np.allclose(c.reset()[0, 36:39], goal_seed0)  # other seed, other goal
-
-
 def test_truncation_at_500_steps(mt1: MetaWorldTaskEnv) -> None:
     first = mt1.reset()
     rng = np.random.default_rng(0)
@@ -240,8 +224,39 @@ def test_step_task_sync_truncation(mt1: MetaWorldTaskEnv) -> None:
     _assert_batched(mt1.step(np.zeros((1, ACT_DIM), np.float32)), 1)
 
 
-def test_mt10_shapes() -> None:
-    with make_env("MT10", seed=0, vector_strategy="sync") as env:
+class _RecordingVectorEnv:
+    """Stands in for SyncVectorEnv: keeps the env constructors, builds nothing."""
+
+    def __init__(self, env_fns, *, autoreset_mode) -> None:
+        self.env_fns, self.unwrapped = env_fns, self
+        self.metadata = {"autoreset_mode": autoreset_mode}
+
+
+@pytest.mark.slow
+def test_mt10_built_like_make_vec_and_its_shapes(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Our MT10 constructors are those of ``gym.make_vec('Meta-World/MT10', seed=...)``
+    (metaworld's ``make_mt_envs``), argument for argument; the benchmark (~6 s to draw its
+    goals) is built once for both, and once more for our MT10 env (`_benchmark` keeps it)."""
+    seed = 5
+    benchmark = metaworld.MT10(seed=seed)
+    monkeypatch.setattr(metaworld, "MT10", lambda seed=None: benchmark)
+    monkeypatch.setattr(gym.vector, "SyncVectorEnv", _RecordingVectorEnv)
+    upstream = gym.make_vec(
+        "Meta-World/MT10", vector_strategy="sync", seed=seed, autoreset_mode=AutoresetMode.SAME_STEP
+    ).env_fns
+    mw._benchmark.cache_clear()
+    ours = mw._env_fns("mt10", seed)  # draws from the same benchmark
+    monkeypatch.undo()
+    assert len(ours) == len(upstream) == 10
+    for up, mine in zip(upstream, ours, strict=True):
+        assert (mine.func, mine.args, mine.keywords) == (up.func, up.args, up.keywords)
+    env_up, env_ours = upstream[1](), snapshot.wrap_env_fn(ours[1])()
+    with env_up, env_ours:
+        assert type(env_ours) is snapshot.SnapshotWrapper
+        np.testing.assert_array_equal(env_ours.reset()[0], env_up.reset()[0])
+        action = np.full(4, 0.5, np.float32)
+        np.testing.assert_array_equal(env_ours.step(action)[0], env_up.step(action)[0])
+    with make_env("MT10", seed=seed, vector_strategy="sync") as env:
         assert env.task_names == TASK_SETS["mt10"].tasks and env.num_tasks == 10
         for sub, name in zip(env.vector_env.envs, env.task_names, strict=True):
             assert type(sub.unwrapped) is metaworld.ALL_V3_ENVIRONMENTS[name]
@@ -256,11 +271,21 @@ def test_mt10_shapes() -> None:
 
 
 def test_async_matches_sync_and_step_task_moves_one_env() -> None:
+    """Two envs built with seed 0, one async and one sync, step alike: seeding reproduces; an
+    env of another seed has other goals."""
     with (
         make_env("mt3", seed=0, vector_strategy="async") as aenv,
         make_env("mt3", seed=0, vector_strategy="sync") as senv,
     ):
         assert isinstance(aenv.vector_env, AsyncVectorEnv) and not aenv.vector_env.shared_memory
+        goal_seed0 = aenv.reset()[0, 36:39]
+        np.testing.assert_array_equal(goal_seed0, senv.reset()[0, 36:39])
+        np.testing.assert_array_equal(aenv.reset(), senv.reset())
+        rng_a, rng_s = np.random.default_rng(7), np.random.default_rng(7)
+        for _ in range(20):
+            acts = aenv.random_actions(rng_a)
+            np.testing.assert_array_equal(acts, senv.random_actions(rng_s))
+            _assert_equal_results(aenv.step(acts), senv.step(acts))
         np.testing.assert_array_equal(aenv.reset(), senv.reset())
         rng = np.random.default_rng(3)
         for k in range(1, 4):
@@ -287,6 +312,8 @@ def test_async_matches_sync_and_step_task_moves_one_env() -> None:
         acts = aenv.random_actions(rng)
         _assert_equal_results(aenv.step(acts), senv.step(acts))
         assert aenv.path_lengths().tolist() == [2, 1, 1]
+    with make_env("mt1", seed=1, vector_strategy="sync") as other:
+        assert not np.allclose(other.reset()[0, 36:39], goal_seed0)  # other seed, other goal
 
 
 # ---------------------------------------------------------------- fake vector envs (fast, exact)

@@ -278,11 +278,15 @@ def records(run_dir):
 
 
 def test_a_run_trains_alike_with_and_without_its_evaluations(tmp_path):
+    """3-step episodes: epoch 0 (steps 9, 10 after 8 of prefill) ends mid-episode, so its
+    evaluation must leave the training episode where it was."""
     often = dict(eval_every=1, eval_episodes=2, final_eval_episodes=3, epochs=2)
-    often |= dict(steps_per_epoch=4, prefill=8)  # one update call per epoch
-    evaluated = records(train(tiny_train_config(out=str(tmp_path / "a"), **often), FakeTaskEnv()))
-    rarely = dict(often, eval_every=100)
-    final_only = records(train(tiny_train_config(out=str(tmp_path / "b"), **rarely), FakeTaskEnv()))
+    often |= dict(steps_per_epoch=2, update_every=2, prefill=8)  # one update call per epoch
+    run = lambda out, changes: records(
+        train(tiny_train_config(out=str(tmp_path / out), **changes), FakeTaskEnv(horizon=3))
+    )
+    evaluated = run("a", often)
+    final_only = run("b", dict(often, eval_every=100))
     assert [r.get("eval_episodes") for r in evaluated] == [2, 3]
     assert [r.get("eval_episodes") for r in final_only] == [None, 3]
     assert all(r["eval_time"] > 0 for r in evaluated)
@@ -298,8 +302,8 @@ def test_the_evaluation_schedule_is_every_eval_every_epochs_and_after_the_last(t
     cfg = tiny_train_config(
         out=str(tmp_path / "run"), epochs=5, eval_every=2, eval_episodes=2, final_eval_episodes=3
     )
-    cfg = cfg.replace(steps_per_epoch=4, update_every=4, prefill=8)  # one update call per epoch
-    got = records(train(cfg, FakeTaskEnv()))
+    cfg = cfg.replace(steps_per_epoch=1, update_every=1, prefill=8)  # one update per epoch
+    got = records(train(cfg, FakeTaskEnv(horizon=2)))
     assert [r["epoch"] for r in got] == [0, 1, 2, 3, 4]
     assert [r.get("eval_episodes") for r in got] == [None, 2, None, 2, 3]
     assert [("eval_return" in r, "eval_success" in r) for r in got] == [
@@ -340,6 +344,7 @@ class EvalNaNEnv(FakeTaskEnv):
 def test_a_nan_reward_in_an_evaluation_stops_the_run_naming_the_task(tmp_path):
     """Before: the NaN went into `eval_return` (null in metrics.jsonl, n/a in the results)."""
     cfg = tiny_train_config(out=str(tmp_path / "run"), epochs=3, eval_every=2, ckpt_every=1)
+    cfg = cfg.replace(steps_per_epoch=1, update_every=1)  # one update per epoch
     with pytest.raises(NonFiniteError, match=r"non-finite reward in task 'fake-1' during evalua"):
         train(cfg, env=EvalNaNEnv(in_step=True))
     assert [r["epoch"] for r in records(tmp_path / "run")] == [0]  # epoch 1's evaluation failed
@@ -366,7 +371,7 @@ def test_non_finite_actions_and_rewards_in_evaluate_name_task_and_episode():
 def camrl_config(tmp_path, **changes):
     camrl = CAMRLConfig(warmup_epochs=1, fw_iters=3, **changes)
     return tiny_train_config(
-        out=str(tmp_path / "run"), algo="camrl", camrl=camrl, steps_per_epoch=4, update_every=2
+        out=str(tmp_path / "run"), algo="camrl", camrl=camrl, steps_per_epoch=2, update_every=2
     )
 
 
@@ -439,20 +444,17 @@ def test_the_cli_exits_1_on_a_non_finite_evaluation(tmp_path, monkeypatch, capsy
     assert capsys.readouterr().err.strip().splitlines() == [f"error: {message}"]
 
 
-@pytest.mark.slow
-@pytest.mark.xdist_group("brax")  # with tests/test_device_train.py: one worker compiles Brax
 def test_a_nan_reward_in_the_on_device_evaluation_stops_the_run():
-    """The on-device evaluation (Brax; jitted, as tests/test_device_train.py explains) checks
-    the same quantities: task 1's rewards made NaN inside the evaluation's scan only."""
+    """The on-device evaluation (a pure-JAX env, tests/fake_device_env.py; jitted, as in
+    tests/test_device_train.py, whose compilations it shares) checks the same quantities:
+    task 1's rewards made NaN inside the evaluation's scan only."""
     import jax.numpy as jnp
+    from fake_device_env import fake_device_task_env
 
     from camrl_jax.device_train import OnDeviceTrainer
-    from camrl_jax.envs.brax import make_brax_env
 
     with jax.disable_jit(False):
-        env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
-        cfg = tiny_train_config(tasks="cheetah-vel", steps_per_epoch=4, update_every=2, prefill=8)
-        trainer = OnDeviceTrainer(cfg, env)
+        trainer = OnDeviceTrainer(tiny_train_config(), fake_device_task_env())
         step = trainer.device_env.step
 
         def nan_step(state, action):
@@ -460,6 +462,5 @@ def test_a_nan_reward_in_the_on_device_evaluation_stops_the_run():
             return state, out._replace(reward=out.reward.at[1].set(jnp.nan))
 
         trainer.device_env = trainer.device_env._replace(step=nan_step)
-        name = re.escape(env.task_names[1])
-        with pytest.raises(NonFiniteError, match=rf"reward in task '{name}' during evaluation \("):
+        with pytest.raises(NonFiniteError, match=r"reward in task 'fake-1' during evaluation \("):
             trainer.evaluate(1)

@@ -111,16 +111,35 @@ def seeds(tmp_path):
     return [write_run(tmp_path / f"seed{s}", s) for s in range(3)]
 
 
-def test_make_figures_writes_every_png_from_the_records(seeds, tmp_path):
-    paths = figures.make_figures(seeds, tmp_path / "figs")
+@pytest.fixture
+def undrawn(monkeypatch):
+    """The figure functions build their figures and return their arrays, but draw no PNG
+    (drawing is most of a figure's time; the tests of `main` and `make_figures` draw every one)."""
+
+    def close(fig, out, **options):
+        camrl_figures.plt.close(fig)
+        return Path(out)
+
+    monkeypatch.setattr(figures, "save", close)
+    monkeypatch.setattr(camrl_figures, "save", close)
+
+
+def test_several_seeds_are_drawn_into_a_directory_of_their_own(seeds, tmp_path, capsys):
+    """`main` draws every PNG of `make_figures` from the records of the first two seeds."""
+    assert figures.main([str(s) for s in seeds[:2]]) == 0
+    (group,) = [p for p in tmp_path.iterdir() if p.name.startswith("figures-2-runs-")]
+    assert group == figures.group_figure_dir(seeds[:2])
+    paths = dict(line.split(": ", 1) for line in capsys.readouterr().out.splitlines())
     assert set(paths) == {"curves", "rewards", "success", "transfer_rank", "i_mul", "frank_wolfe"}
-    for path in paths.values():
-        assert path.parent == tmp_path / "figs" and path.read_bytes()[:8] == PNG
+    for name, path in paths.items():
+        assert Path(path) == group / f"{name}.png" and Path(path).read_bytes()[:8] == PNG
+    assert (group / "runs.txt").read_text().split() == [str(s) for s in seeds[:2]]
+    assert not any((s / "figures").exists() for s in seeds)  # no run's own figures touched
+    assert figures.group_figure_dir(seeds[1:]) != group  # another set of runs, another folder
 
 
-def test_reward_curves_are_mean_and_standard_error_over_seeds(seeds, tmp_path):
+def test_reward_curves_are_mean_and_standard_error_over_seeds(seeds, tmp_path, undrawn):
     curves = figures.reward_curves(seeds, tmp_path / "r.png")
-    assert (tmp_path / "r.png").read_bytes()[:8] == PNG
     runs = [records(s) for s in seeds]
     evals = as_float([[r["eval_return"] for r in rs if "eval_return" in r] for rs in runs])
     np.testing.assert_array_equal(curves["eval_return"]["epochs"], [1, 3, 5, 7])
@@ -149,7 +168,7 @@ def test_reward_curves_refuse_runs_of_different_tasks(tmp_path):
         figures.reward_curves([a, b], tmp_path / "r.png")
 
 
-def test_transfer_rank_is_b_minus_i_beside_column_ranks(seeds, tmp_path):
+def test_transfer_rank_is_b_minus_i_beside_column_ranks(seeds, tmp_path, undrawn):
     result = figures.transfer_rank(seeds[0], tmp_path / "b.png")
     last = records(seeds[0])[-1]
     assert result["epoch"] == last["epoch"] == 7
@@ -176,7 +195,7 @@ def test_performance_rank_shares_ties():
     )
 
 
-def test_i_mul_curves_are_the_recorded_terms_and_modes(seeds, tmp_path):
+def test_i_mul_curves_are_the_recorded_terms_and_modes(seeds, tmp_path, undrawn):
     result = figures.i_mul_curves(seeds[0], tmp_path / "i.png")
     recs = records(seeds[0])
     np.testing.assert_array_equal(result["epochs"], range(8))
@@ -186,7 +205,7 @@ def test_i_mul_curves_are_the_recorded_terms_and_modes(seeds, tmp_path):
     assert camrl_figures._spans(np.arange(8), result["curriculum"]) == [(2.5, 1.0), (4.5, 2.0)]
 
 
-def test_frank_wolfe_arrays_are_recorded_positions(seeds, tmp_path):
+def test_frank_wolfe_arrays_are_recorded_positions(seeds, tmp_path, undrawn):
     result = figures.frank_wolfe_convergence(seeds[0], tmp_path / "fw.png")
     found = [
         (r["epoch"], i, p) for r in records(seeds[0]) for i, p in enumerate(r.get("positions", []))
@@ -213,9 +232,8 @@ def test_sac_run_skips_the_camrl_figures(tmp_path, capsys):
     assert names == ["curves.png", "rewards.png", "success.png"]
 
 
-def test_soft_rank_curves_come_from_soft_rank(tmp_path):
+def test_soft_rank_curves_come_from_soft_rank(tmp_path, undrawn):
     result = figures.soft_rank_curves(tmp_path / "sr.png", ds=(1.0, 200.0), num=21)
-    assert (tmp_path / "sr.png").read_bytes()[:8] == PNG
     assert result["soft"].shape == (2, 21)
     for k in (0, 7, 20):
         vector = np.array([result["x"][k], *result["others"]], np.float32)
@@ -238,9 +256,8 @@ def test_cli_writes_to_the_first_run_by_default(tmp_path, capsys):
         figures.main([str(tmp_path / "missing")])
 
 
-def test_summary_curves_are_task_means_with_a_band_over_seeds(seeds, tmp_path):
+def test_summary_curves_are_task_means_with_a_band_over_seeds(seeds, tmp_path, undrawn):
     curves = figures.summary_curves(seeds, tmp_path / "c.png")
-    assert (tmp_path / "c.png").read_bytes()[:8] == PNG
     assert set(curves) == {"eval_success", "eval_return", "train_return"}
     runs = [records(s) for s in seeds]
     evals = as_float([[r["eval_return"] for r in rs if "eval_return" in r] for rs in runs])
@@ -269,16 +286,6 @@ def test_runs_of_other_settings_are_refused_with_one_line(tmp_path, capsys):
     assert not (sac / "figures").exists() and not (mtsac / "figures").exists()
     with pytest.raises(figures.FigureError, match="algo"):
         figures.make_figures([sac, mtsac], tmp_path / "figs")
-
-
-def test_several_seeds_are_drawn_into_a_directory_of_their_own(seeds, tmp_path, capsys):
-    assert figures.main([str(s) for s in seeds[:2]]) == 0
-    (group,) = [p for p in tmp_path.iterdir() if p.name.startswith("figures-2-runs-")]
-    assert group == figures.group_figure_dir(seeds[:2])
-    assert (group / "curves.png").exists() and (group / "rewards.png").exists()
-    assert (group / "runs.txt").read_text().split() == [str(s) for s in seeds[:2]]
-    assert not any((s / "figures").exists() for s in seeds)  # no run's own figures touched
-    assert figures.group_figure_dir(seeds[1:]) != group  # another set of runs, another folder
 
 
 def test_comparison_figures(tmp_path):

@@ -21,11 +21,10 @@ LOSSES = np.array([[1.0, 0.0, 4.0], [2.0, 0.0, 2.0], [3.0, 3.0, 0.0]], np.float3
 RETURNS = np.array([[0.0, 1.0, 4.0], [0.0, 2.0, 2.0], [3.0, 3.0, 0.0]], np.float32)
 
 
-@pytest.fixture(params=["eager", "jit"])
-def terms_fn(request):
-    """`indicator_terms` as is, or jitted with a, b, c static (no-op under JAX_DISABLE_JIT=1)."""
-    if request.param == "eager":
-        return ind.indicator_terms
+@pytest.fixture
+def terms_fn():
+    """`indicator_terms` jitted with a, b, c static: op by op in a test's [eager] variant,
+    compiled in its [jit] one."""
     return jax.jit(ind.indicator_terms, static_argnames=("a", "b", "c"))
 
 

@@ -9,26 +9,38 @@ import pytest
 
 from camrl_jax import replay as rb
 
-pytestmark = pytest.mark.pure
 T, OBS, ACT = 3, 2, 1
 
 
 def numbered(lead, start=0.0) -> rb.Transition:
-    """Transitions whose reward is their index (+ start), other fields derived from it."""
-    r = start + jnp.arange(int(np.prod(lead)), dtype=jnp.float32).reshape(lead)
-    return rb.Transition(
-        obs=jnp.repeat(r[..., None], OBS, -1),
-        action=r[..., None],
-        reward=r,
-        next_obs=jnp.repeat(r[..., None], OBS, -1) + 0.5,
-        terminal=jnp.zeros(lead),
+    """Transitions whose reward is their index (+ start), other fields derived from it (numpy,
+    so that building them runs no JAX op)."""
+    r = start + np.arange(int(np.prod(lead)), dtype=np.float32).reshape(lead)
+    return jax.tree.map(
+        jnp.asarray,
+        rb.Transition(
+            obs=np.repeat(r[..., None], OBS, -1),
+            action=r[..., None],
+            reward=r,
+            next_obs=np.repeat(r[..., None], OBS, -1) + np.float32(0.5),
+            terminal=np.zeros(lead, np.float32),
+        ),
     )
 
 
+# jitted (op by op in an `[eager]` variant); the batch size static
+insert, insert_task = jax.jit(rb.insert), jax.jit(rb.insert_task)
+sample, sample_task = (
+    jax.jit(rb.sample, static_argnums=2),
+    jax.jit(rb.sample_task, static_argnums=3),
+)
+
+
+@pytest.mark.pure
 def test_insert_wraps_around_per_task():
     replay = rb.init_replay(T, 4, OBS, ACT)
-    replay = rb.insert(replay, numbered((T, 3)))  # rewards 0..8, task t holds 3t..3t+2
-    replay = rb.insert(replay, numbered((T, 3), start=100.0))
+    replay = insert(replay, numbered((T, 3)))  # rewards 0..8, task t holds 3t..3t+2
+    replay = insert(replay, numbered((T, 3), start=100.0))
     np.testing.assert_array_equal(replay.pointer, [2, 2, 2])
     np.testing.assert_array_equal(replay.size, [4, 4, 4])
     # task 0: slots 0..2 got 0,1,2; then 100,101,102 went to slots 3,0,1
@@ -37,10 +49,11 @@ def test_insert_wraps_around_per_task():
     np.testing.assert_array_equal(replay.data.next_obs[0, :, 0], [101.5, 102.5, 2.5, 100.5])
 
 
+@pytest.mark.pure
 def test_insert_task_touches_only_that_task():
-    replay = rb.insert(rb.init_replay(T, 5, OBS, ACT), numbered((T, 2)))
+    replay = insert(rb.init_replay(T, 5, OBS, ACT), numbered((T, 2)))
     before = jax.device_get(replay)
-    replay = rb.insert_task(replay, jnp.int32(1), numbered((4,), start=50.0))
+    replay = insert_task(replay, jnp.int32(1), numbered((4,), start=50.0))
     np.testing.assert_array_equal(replay.size, [2, 5, 2])
     np.testing.assert_array_equal(replay.pointer, [2, 1, 2])
     np.testing.assert_array_equal(replay.data.reward[1], [53.0, 3.0, 50.0, 51.0, 52.0])
@@ -49,27 +62,25 @@ def test_insert_task_touches_only_that_task():
             np.testing.assert_array_equal(new[t], old[t])
 
 
-def test_sample_stays_inside_each_tasks_filled_part():
+@pytest.mark.pure
+def test_sample_stays_inside_each_tasks_filled_part_and_sample_task_draws_the_same():
     replay = rb.init_replay(T, 50, OBS, ACT)
-    replay = rb.insert_task(replay, jnp.int32(0), numbered((3,)))
-    replay = rb.insert_task(replay, jnp.int32(1), numbered((20,), start=100.0))
-    replay = rb.insert_task(replay, jnp.int32(2), numbered((1,), start=7.0))
-    batch = rb.sample(replay, jax.random.split(jax.random.key(0), T), 64)
+    replay = insert_task(replay, jnp.int32(0), numbered((3,)))
+    replay = insert_task(replay, jnp.int32(1), numbered((20,), start=100.0))
+    replay = insert_task(replay, jnp.int32(2), numbered((1,), start=7.0))
+    keys = jax.random.split(jax.random.key(0), T)
+    batch = sample(replay, keys, 64)
     assert batch.obs.shape == (T, 64, OBS) and batch.action.shape == (T, 64, ACT)
     assert set(np.asarray(batch.reward[0]).tolist()) <= {0.0, 1.0, 2.0}
     assert np.all((batch.reward[1] >= 100) & (batch.reward[1] < 120))
     np.testing.assert_array_equal(batch.reward[2], 7.0)
     # each sampled row is one whole transition
     np.testing.assert_array_equal(batch.next_obs[..., 0], batch.reward + 0.5)
-
-
-def test_sample_task_draws_what_sample_draws_for_that_task():
-    replay = rb.insert(rb.init_replay(T, 8, OBS, ACT), numbered((T, 6)))
-    keys = jax.random.split(jax.random.key(3), T)
-    batch = rb.sample(replay, keys, 5)
+    # `sample_task` draws exactly what `sample` draws for that task with the same key
     for t in range(T):
-        one = rb.sample_task(replay, jnp.int32(t), keys[t], 5)
+        one = sample_task(replay, jnp.int32(t), keys[t], 64)
         np.testing.assert_array_equal(one.reward, batch.reward[t])
+        np.testing.assert_array_equal(one.obs, batch.obs[t])
 
 
 def test_bytes_per_transition():

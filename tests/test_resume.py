@@ -3,11 +3,12 @@
 A run resumed from a checkpoint must equal the uninterrupted run record for record
 (`metrics.jsonl` without its wall-clock fields) with bitwise-equal final parameters; a run
 killed at random moments, also while it writes a checkpoint, must resume each time from a
-readable one; a checkpoint of another config is refused naming the fields.
+readable one; a run stopped by Ctrl-C resumes from `--out` alone; a checkpoint of another
+config is refused naming the fields.
 
 These tests run jitted even under JAX_DISABLE_JIT=1 (they compare two runs with each other, not
 a jitted function with its reference): eager, one short CAMRL run takes about half a minute.
-The killed runs are subprocesses (`RUNNER`), which never see JAX_DISABLE_JIT.
+The killed runs are subprocesses of `experiments/run.py`, which never see JAX_DISABLE_JIT.
 """
 
 from __future__ import annotations
@@ -35,12 +36,15 @@ from camrl_jax.checkpoint import (
     CheckpointMismatchError,
     abstract,
 )
-from camrl_jax.config import CAMRLConfig, ConfigError, TrainConfig
+from camrl_jax.config import CAMRLConfig, ConfigError
 from camrl_jax.envs.base import TaskEnv
 from camrl_jax.run_dir import RUN_MARKER, keep_metrics_before
 from camrl_jax.train import WALL_CLOCK_FIELDS, make_trainer, train
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+import run  # noqa: E402
+
 TINY_CAMRL = CAMRLConfig(warmup_epochs=1, fw_iters=2, mutual_pairs=1, mutual_horizon=5)
 
 
@@ -65,14 +69,21 @@ def records(run_dir: Path) -> list[dict]:
     ]
 
 
-def final_arrays(run_dir: Path, cfg, env=None) -> dict:
-    """The arrays of the run's last checkpoint, as numpy (`env`: a FakeTaskEnv by default)."""
+def final_arrays(run_dirs, cfg, env=None) -> list[dict]:
+    """The arrays of each run's last checkpoint, as numpy, restored like those of one trainer of
+    `cfg` (on `env`: a FakeTaskEnv by default; False builds the config's own)."""
     trainer = make_trainer(cfg, fake_env() if env is None else (env or None))
     try:
-        with Checkpointer(run_dir) as checkpointer:
-            arrays, _ = checkpointer.restore(None, abstract(trainer.checkpoint_arrays()))
+        like = abstract(trainer.checkpoint_arrays())
     finally:
         trainer.close()
+    return [saved_arrays(run_dir, like) for run_dir in run_dirs]
+
+
+def saved_arrays(run_dir: Path, like) -> dict:
+    """The arrays of the run's last checkpoint restored like `like`, as numpy."""
+    with Checkpointer(run_dir) as checkpointer:
+        arrays, _ = checkpointer.restore(None, like)
     return jax.tree.map(np.asarray, arrays)
 
 
@@ -93,8 +104,9 @@ class Killed(Exception):
     """Stands in for a SIGKILL right after a checkpoint was written (in-process)."""
 
 
-def train_killed_after(cfg, step: int, monkeypatch, env_class=FakeTaskEnv) -> None:
-    """Train `cfg`, stopping it as if killed once checkpoint `step` is committed."""
+def train_killed_after(cfg, step: int, monkeypatch, env_class=FakeTaskEnv, env=True) -> None:
+    """Train `cfg` (on `fake_env(env_class)`, or with `env=None` on the config's own), stopping
+    it as if killed once checkpoint `step` is committed."""
     save = Checkpointer.save
 
     def save_then_die(self, n, arrays, host_state):
@@ -106,30 +118,53 @@ def train_killed_after(cfg, step: int, monkeypatch, env_class=FakeTaskEnv) -> No
     with monkeypatch.context() as patch:
         patch.setattr(Checkpointer, "save", save_then_die)
         with pytest.raises(Killed):
-            train(cfg, fake_env(env_class))
+            train(cfg, fake_env(env_class) if env else None)
 
 
-@pytest.mark.parametrize("algo", ["sac", "camrl"])
-def test_resumed_run_equals_the_uninterrupted_one(tmp_path, algo, monkeypatch):
+def test_resumed_camrl_run_equals_the_uninterrupted_one(tmp_path, monkeypatch):
     """CAMRL is killed after epoch 1, whose mode draw (seed 0's first u: parallel) is in that
-    checkpoint, so that epoch 2's curriculum epoch needs the restored mode RNG."""
-    kill = 2 if algo == "camrl" else 1
+    checkpoint, so that epoch 2's curriculum epoch needs the restored mode RNG. (SAC's exact
+    resume: `test_interrupted_and_killed_run_resumes_exactly`.)"""
     whole, parts = tmp_path / "whole", tmp_path / "parts"
-    train(config(whole, algo=algo, epochs=3), fake_env())
-    train_killed_after(config(parts, algo=algo, epochs=3), kill, monkeypatch)
-    assert [r["epoch"] for r in records(parts)] == list(range(kill))
-    train(config(parts, algo=algo, epochs=3), fake_env())  # the same OUT: resumes
+    train(config(whole, algo="camrl", epochs=3), fake_env())
+    train_killed_after(config(parts, algo="camrl", epochs=3), 2, monkeypatch)
+    assert [r["epoch"] for r in records(parts)] == [0, 1]
+    train(config(parts, algo="camrl", epochs=3), fake_env())  # the same OUT: resumes
     assert [r["epoch"] for r in records(parts)] == [0, 1, 2]
     assert records(parts) == records(whole)
-    if algo == "camrl":  # mode draws and mutual evaluation ran after the resume too
-        assert all("i_mul" in r and "performance" in r for r in records(whole))
-        assert [r["mode"] for r in records(parts)] == ["parallel", "parallel", "curriculum"]
-        # epoch 2 drew seed 0's second u; a mode RNG not restored would redraw the first
-        u = np.random.default_rng([0, 1]).uniform(size=2)
-        i_mul = records(parts)[2]["i_mul"]
-        assert choose_mode(i_mul, u[1]) and not choose_mode(i_mul, u[0])
-    cfg = config(whole, algo=algo, epochs=3)
-    assert_bitwise_equal(final_arrays(whole, cfg), final_arrays(parts, cfg))
+    # mode draws and mutual evaluation ran after the resume too
+    assert all("i_mul" in r and "performance" in r for r in records(whole))
+    assert [r["mode"] for r in records(parts)] == ["parallel", "parallel", "curriculum"]
+    # epoch 2 drew seed 0's second u; a mode RNG not restored would redraw the first
+    u = np.random.default_rng([0, 1]).uniform(size=2)
+    i_mul = records(parts)[2]["i_mul"]
+    assert choose_mode(i_mul, u[1]) and not choose_mode(i_mul, u[0])
+    cfg = config(whole, algo="camrl", epochs=3)
+    assert_bitwise_equal(*final_arrays((whole, parts), cfg))
+
+
+MINIGRID = "MiniGrid-LavaGapS7-v0,MiniGrid-DistShift2-v0"  # short evaluation episodes
+ONE_LAYER = dataclasses.replace(TINY_SAC, hidden=(16,))  # fewer new programs to compile
+
+
+def test_minigrid_run_resumed_with_more_epochs_equals_the_uninterrupted_one(tmp_path, monkeypatch):
+    """A MiniGrid run (discrete SAC, the MRCL teachers' and the grids' state) with the automatic
+    replay capacity (prefill + 2 epochs = 32) killed after epoch 1 of 2 and resumed with epochs=3
+    keeps its checkpoint's capacity (`saved_replay_capacity`; one for 3 epochs would not restore)
+    and ends record for record, with bitwise-equal arrays, like an uninterrupted 3-epoch run of
+    capacity 32 (which wraps around in epoch 3)."""
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    minigrid = dict(tasks=MINIGRID, replay_capacity=0, epochs=3, eval_every=3, sac=ONE_LAYER)
+    train(config(whole, **{**minigrid, "replay_capacity": 32}))
+    train_killed_after(config(parts, **{**minigrid, "epochs": 2}), 1, monkeypatch, env=None)
+    train(config(parts, **minigrid))
+    assert [r["epoch"] for r in records(parts)] == [0, 1, 2]
+    assert records(parts) == records(whole)
+    assert "mrcl_distribution" in records(whole)[-1]
+    config_json = json.loads((parts / "config.json").read_text())
+    assert config_json["replay_capacity_per_task"] == 32
+    cfg = config(whole, **{**minigrid, "replay_capacity": 32})
+    assert_bitwise_equal(*final_arrays((whole, parts), cfg, False))
 
 
 class StatelessEnv(FakeTaskEnv):
@@ -149,7 +184,8 @@ def test_resume_without_env_state_restarts_the_episodes(tmp_path, capsys, monkey
         "cannot save its state; the resumed run restarts every episode" in capsys.readouterr().err
     )
     assert [r["epoch"] for r in records(tmp_path)] == [0, 1]
-    data = final_arrays(tmp_path, cfg, fake_env(StatelessEnv))["replay"].data
+    (arrays,) = final_arrays([tmp_path], cfg, fake_env(StatelessEnv))
+    data = arrays["replay"].data
     start = fake_env()._start
     np.testing.assert_array_equal(data.obs[:, 24], start)  # the restarted episode's first obs
     assert not np.allclose(data.next_obs[:, 23], start)  # ... where the old one was mid-way
@@ -190,31 +226,32 @@ def test_keep_metrics_before_moves_later_and_cut_off_lines(tmp_path):
 
 
 # --- killed runs ------------------------------------------------------------------------------
-RUNNER = """
-import json, sys
-sys.path.insert(0, sys.argv[3])
-from conftest import FakeTaskEnv, TINY_SAC
-from camrl_jax.config import CAMRLConfig, TrainConfig
-from camrl_jax.train import train
-changes = json.loads(sys.argv[2])
-camrl = CAMRLConfig(**changes.pop("camrl", {}))
-env = FakeTaskEnv(horizon=5) if changes.pop("fake", False) else None
-train(TrainConfig(out=sys.argv[1], sac=TINY_SAC, camrl=camrl, progress=False, **changes), env)
-"""
+RUN_PY = ROOT / "experiments" / "run.py"
+EPOCHS = 5
+# Meta-World mt1 (async workers), SAC: epochs of 20 steps end mid-episode (500 steps), so the
+# simulator's state must come back too; a 14 MB replay buffer makes each write take a while.
+FLAGS = [
+    "--tasks", "mt1", "--algo", "sac", "--epochs", str(EPOCHS), "--steps-per-epoch", "20",
+    "--update-every", "10", "--prefill", "20", "--replay-capacity", "40000", "--eval-every", "2",
+    "--eval-episodes", "1", "--final-eval-episodes", "1", "--ckpt-every", "1",
+    "--sac.hidden", "16", "16", "--sac.batch-size", "8", "--no-progress", "--no-figures",
+]  # fmt: skip
 
 
-def launch(run_dir: Path, changes: dict) -> subprocess.Popen:
-    """`RUNNER` on `changes` to TrainConfig (plus `camrl`: CAMRLConfig fields, `fake`: train on
-    a FakeTaskEnv), jitted, in a subprocess."""
+def launch(args: list) -> subprocess.Popen:
+    """`experiments/run.py args`, jitted (XLA's backend optimisation off: the runs are compared
+    with each other, never timed, and compiling is most of their time), in a session of its own
+    (a Ctrl-C goes to the whole foreground group)."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}
-    args = [str(run_dir), json.dumps(changes), str(ROOT / "tests")]
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
     return subprocess.Popen(
-        [sys.executable, "-c", RUNNER, *args],
+        [sys.executable, str(RUN_PY), *map(str, args)],
         cwd=ROOT,
         env=env,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
+        start_new_session=True,
     )
 
 
@@ -252,6 +289,11 @@ def writing(run_dir: Path) -> bool:
     return folder.is_dir() and any(TMP_SUFFIX in p.name for p in folder.iterdir())
 
 
+def epochs_logged(run_dir: Path) -> int:
+    path = run_dir / "metrics.jsonl"
+    return len(path.read_text().splitlines()) if path.exists() else 0
+
+
 def resumed_after(err: str) -> int:
     """The epoch a run's stderr says it resumed after."""
     match = re.search(r"resuming .* after epoch (\d+)", err)
@@ -260,35 +302,46 @@ def resumed_after(err: str) -> int:
 
 
 @pytest.mark.slow
-def test_run_sigkilled_mid_checkpoint_resumes_exactly(tmp_path):
-    """ENVS=sync Meta-World mt1, SAC, CKPT_EVERY=1: a run SIGKILLed while it writes a checkpoint
-    (one has committed before) resumes from its last readable checkpoint and ends record for
-    record, with bitwise-equal arrays, like the run never killed. Epochs of 50 steps end
-    mid-episode, so the simulator's state must come back too; a 14 MB replay buffer makes each
-    write take a while."""
-    changes = dict(
-        tasks="mt1", algo="sac", envs="sync", epochs=4, steps_per_epoch=50, update_every=25,
-        prefill=50, replay_capacity=40_000, eval_every=2, eval_episodes=1, final_eval_episodes=1,
-        ckpt_every=1,
-    )  # fmt: skip
-    whole, killed = tmp_path / "whole", tmp_path / "killed"
-    straight = launch(whole, changes)
-    proc, mid_write = launch(killed, changes), False
+def test_interrupted_and_killed_run_resumes_exactly(tmp_path):
+    """`experiments/run.py`, CKPT_EVERY=1 (`FLAGS`): Ctrl-C (SIGINT to the process group) stops
+    the run after an epoch with a checkpoint, exit 130 and one line naming the resume command;
+    `--out` alone resumes it; SIGKILLed while it writes a checkpoint (one has committed before)
+    it resumes, again from `--out` alone, from its last readable checkpoint; it ends record for
+    record, with bitwise-equal arrays, like the run never stopped."""
+    whole, run_dir = tmp_path / "whole", tmp_path / "run"
+    straight, proc = launch([*FLAGS, "--out", whole]), launch([*FLAGS, "--out", run_dir])
+    wait_for(lambda: epochs_logged(run_dir) >= 1, proc)
+    os.killpg(proc.pid, signal.SIGINT)  # what Ctrl-C does: the whole foreground group
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130, err
+    done = epochs_logged(run_dir)
+    assert 1 <= done < EPOCHS and committed(run_dir)[-1] == done
+    assert err.strip().splitlines() == [
+        f"SIGINT: stopped after epoch {done} of {EPOCHS} and saved a checkpoint in {run_dir}; "
+        f"resume with: make experiment OUT={run_dir}"
+    ]
+    mid_write = False
     for _ in range(3):  # a kill may land just after a write: try again
-        wait_for(lambda: writing(killed) and committed(killed), proc)
+        proc = launch(["--out", run_dir])
+        wait_for(lambda: writing(run_dir), proc)
         os.kill(proc.pid, signal.SIGKILL)
         proc.communicate()
-        mid_write = writing(killed)
-        with Checkpointer(killed) as checkpointer:  # readable: its host state and config
+        mid_write = writing(run_dir)
+        with Checkpointer(run_dir) as checkpointer:  # readable: its host state and config
             step, host = checkpointer.restore_host()
-        assert step == committed(killed)[-1] == host["epoch"] < 4
-        proc = launch(killed, changes)
+        assert step == committed(run_dir)[-1] == host["epoch"] < EPOCHS
         if mid_write:
             break
     assert mid_write, "no kill landed during a checkpoint write"
-    assert resumed_after(finish(proc)) == step
+    assert resumed_after(finish(launch(["--out", run_dir]))) == step
     finish(straight)
-    assert [r["epoch"] for r in records(killed)] == [0, 1, 2, 3]
-    assert records(killed) == records(whole)
-    cfg = TrainConfig(sac=TINY_SAC, progress=False, **changes)
-    assert_bitwise_equal(final_arrays(whole, cfg, env=False), final_arrays(killed, cfg, env=False))
+    assert [r["epoch"] for r in records(run_dir)] == list(range(EPOCHS))
+    assert records(run_dir) == records(whole)
+    last = records(whole)[-1]  # a real Meta-World evaluation: 500 steps of the policy
+    assert len(last["eval_return"]) == 1 and last["eval_success"][0] in (0.0, 1.0)
+    assert np.isfinite(last["eval_return"][0]) and "reach-v3" in (whole / "results.md").read_text()
+    # The arrays' shapes from a trainer of the run's config on an env of mt1's dimensions
+    # (building Meta-World here would cost seconds and change nothing).
+    trainer = make_trainer(run.parse_args(FLAGS)[1], FakeTaskEnv(1, obs_dim=39, act_dim=4))
+    like = abstract(trainer.checkpoint_arrays())
+    assert_bitwise_equal(*(saved_arrays(d, like) for d in (whole, run_dir)))

@@ -64,7 +64,8 @@ def test_a_file_and_an_uncreatable_directory_are_refused(tmp_path):
 def test_a_new_or_empty_directory_becomes_a_marked_run(tmp_path):
     (tmp_path / "empty").mkdir()
     for out in (tmp_path / "empty", tmp_path / "new" / "run"):
-        train(tiny_train_config(out=str(out), epochs=1), env=FakeTaskEnv())
+        cfg = tiny_train_config(out=str(out), epochs=1, steps_per_epoch=2, update_every=2)
+        train(cfg, env=FakeTaskEnv())  # (2 updates, op by op)
         assert (out / RUN_MARKER).is_file() and is_run_dir(out)
         assert (out / "metrics.jsonl").exists()
 

@@ -29,11 +29,14 @@ SCRIPT = ROOT / "tests" / "multidevice.py"
 
 
 def _env(devices: int | None) -> dict:
-    """The environment of a subprocess: jit on, `devices` forced host devices (None: 1)."""
+    """The environment of a subprocess: jit on, `devices` forced host devices (None: 1), and
+    XLA's backend optimisation off: these runs are compared with each other, never timed, and
+    compiling their update steps is most of their time (about half as long at level 0)."""
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_DISABLE_JIT", "XLA_FLAGS")}
     env.pop("JAX_NUM_CPU_DEVICES", None)
+    env["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
     if devices:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
     return env
 
 
@@ -44,11 +47,12 @@ def _run(args, devices=None, timeout=300) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
-def test_sharded_over_four_devices_equals_unsharded():
-    """Distral (split and replicated leaves) and CAMRL (a parallel and a curriculum epoch) over
-    4 devices equal 1 device; T=4 over 3 devices is refused; a NaN reward is named with its
-    task when sharded."""
-    result = _run(["sharded"], devices=4)
+def test_sharded_over_four_devices_equals_unsharded(tmp_path):
+    """Distral (split and replicated leaves; whole runs) and CAMRL (a parallel and a curriculum
+    epoch) over 4 devices equal 1 device; the 4-device Distral run resumed on 1 device from its
+    first checkpoint ends like the 1-device run; T=4 over 3 devices is refused; a NaN reward is
+    named with its task when sharded."""
+    result = _run(["sharded", tmp_path], devices=4)
     assert result.returncode == 0 and result.stdout.strip().endswith("ok"), result.stderr[-4000:]
 
 
@@ -143,7 +147,8 @@ def _assert_same(a, b):
 def test_overlap_acts_with_the_parameters_before_the_latest_update(overlap):
     """With overlap a chunk acts with the policy from before the update still running, and
     returns the previous update's metrics; without, it acts with the newest policy."""
-    trainer = Trainer(tiny_train_config(algo="sac", overlap=overlap), FakeTaskEnv())
+    cfg = tiny_train_config(algo="sac", overlap=overlap, update_every=1, prefill=8)
+    trainer = Trainer(cfg, FakeTaskEnv())  # one update per chunk: run op by op
     trainer.prefill()
     view = trainer.agent.acting_view
     before = jax.device_get(view(trainer.state))

@@ -50,7 +50,8 @@ def softmax(x):
 
 def reference(params, x, task, num_layers, num_modules):
     """`ModularGatedCascadeCondNet.forward` written out with loops over modules, in float64."""
-    p, relu, m = params["params"]["SoftModularNet_0"], lambda v: np.maximum(v, 0.0), num_modules
+    p = jax.device_get(params["params"]["SoftModularNet_0"])  # numpy: slicing runs no JAX op
+    relu, m = lambda v: np.maximum(v, 0.0), num_modules
     x = np.asarray(x, np.float64)
     f, embed = x, p["state_embedding"]
     for i in range(len(embed) - 1):
@@ -81,38 +82,46 @@ def reference(params, x, task, num_layers, num_modules):
     return dense(p["head"], out), np.stack(weights, axis=1), last
 
 
-@pytest.mark.pure
-@pytest.mark.parametrize("num_layers, num_modules", [(2, 2), (3, 3)])
-def test_forward_and_routing_equal_the_published_structure_by_hand(num_layers, num_modules):
-    shape = dict(num_layers=num_layers, num_modules=num_modules)
-    nets = make_softmodule_networks(ACT, T, HIDDEN, **shape)
-    obs, action, task = inputs()
-    actor, critic = random_params(nets, obs, action, task)
-    out, layers, last = reference(actor, obs, task, num_layers, num_modules)
-    mean, log_std = jax.jit(nets.actor.apply)(actor, obs, task)
-    np.testing.assert_allclose(mean, out[:, :ACT], rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(log_std, np.clip(out[:, ACT:], -20, 2), rtol=1e-4, atol=1e-5)
-    routing = jax.jit(functools.partial(routing_weights, nets.actor))(actor, obs, task)
-    np.testing.assert_allclose(routing.layers, layers, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(routing.output, last, rtol=1e-4, atol=1e-6)
+def np_actor(params, obs, task, num_layers=2, num_modules=2):
+    """The actor written out: `(mean, log_std)`, the log-std clamped."""
+    out = reference(params, obs, task, num_layers, num_modules)[0]
+    return out[:, :ACT], np.clip(out[:, ACT:], -20.0, 2.0)
 
-    q = jax.jit(nets.critic.apply)(critic, obs, action, task)
-    for k in range(2):
-        one = {"params": twin_slice(critic, k)["params"]["VmapSoftModuleQ_0"]}
-        x = jnp.concatenate([obs, action], -1)
-        expected, _, _ = reference(one, x, task, num_layers, num_modules)
-        np.testing.assert_allclose(q[k], expected[:, 0], rtol=1e-4, atol=1e-5)
-    assert not np.allclose(q[0], q[1], atol=1e-4)  # two independent parameter sets
+
+def np_critic(params, obs, action, task, num_layers=2, num_modules=2):
+    """The twin critic written out, each twin from its own parameter slice: `[2, N]`."""
+    x = np.concatenate([obs, action], -1)
+    params = jax.device_get(params)  # numpy: slicing runs no JAX op
+    twins = [{"params": twin_slice(params, k)["params"]["VmapSoftModuleQ_0"]} for k in range(2)]
+    return np.stack([reference(p, x, task, num_layers, num_modules)[0][:, 0] for p in twins])
 
 
 @pytest.mark.pure
-def test_routing_weights_are_row_stochastic_and_depend_on_the_task():
+def test_forward_and_routing_equal_the_published_structure_by_hand():
+    """3 layers of 3 modules (every branch of the structure: a middle routing, conditioned on
+    the earlier ones, and the output routing; the default 2 x 2 networks are checked through
+    the losses below): outputs and routing weights by hand, the routing row-stochastic and
+    task-dependent, the outputs task-dependent."""
     L, M = 3, 3
     nets = make_softmodule_networks(ACT, T, HIDDEN, num_layers=L, num_modules=M)
-    obs, action, task = inputs()
+    obs, action, task = inputs()  # tasks 0, 1, 2, 0, ..
     actor, critic = random_params(nets, obs, action, task)
+    actor_apply, critic_apply = jax.jit(nets.actor.apply), jax.jit(nets.critic.apply)
     actor_routing_of = jax.jit(functools.partial(routing_weights, nets.actor))
+
+    # the forward pass and the routing weights equal the structure written out
+    out, layers, last = reference(actor, obs, task, L, M)
+    mean, log_std = actor_apply(actor, obs, task)
+    np.testing.assert_allclose(mean, out[:, :ACT], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(log_std, np.clip(out[:, ACT:], -20, 2), rtol=1e-4, atol=1e-5)
     actor_routing = actor_routing_of(actor, obs, task)
+    np.testing.assert_allclose(actor_routing.layers, layers, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(actor_routing.output, last, rtol=1e-4, atol=1e-6)
+    q = critic_apply(critic, obs, action, task)
+    np.testing.assert_allclose(q, np_critic(critic, obs, action, task, L, M), rtol=1e-4, atol=1e-5)
+    assert not np.allclose(q[0], q[1], atol=1e-4)  # two independent parameter sets
+
+    # the routing weights: shapes, and every row a distribution
     critic_routing = jax.jit(functools.partial(routing_weights, nets.critic))(
         critic, obs, action, task
     )
@@ -125,21 +134,15 @@ def test_routing_weights_are_row_stochastic_and_depend_on_the_task():
             assert np.all(weights >= 0)
             np.testing.assert_allclose(weights.sum(-1), 1.0, rtol=1e-5)
 
-    same_obs = jnp.broadcast_to(obs[:1], (N, OBS))  # tasks 0, 1, 2, 0, ..
+    # the same observation in every row: routing and outputs depend on the task alone
+    same_obs = jnp.broadcast_to(obs[:1], (N, OBS))
+    same_action = jnp.broadcast_to(action[:1], (N, ACT))
     per_task = actor_routing_of(actor, same_obs, task)
     assert not np.allclose(per_task.layers[0], per_task.layers[1], atol=1e-4)
     assert not np.allclose(per_task.output[1], per_task.output[2], atol=1e-4)
     np.testing.assert_allclose(per_task.layers[0], per_task.layers[3], rtol=1e-6)
-
-
-def test_outputs_depend_on_the_task():
-    nets = make_softmodule_networks(ACT, T, HIDDEN)
-    obs, action, task = inputs()  # tasks 0, 1, 2, 0, ..
-    actor, critic = random_params(nets, obs, action, task)
-    same_obs = jnp.broadcast_to(obs[:1], (N, OBS))
-    same_action = jnp.broadcast_to(action[:1], (N, ACT))
-    mean, _ = nets.actor.apply(actor, same_obs, task)
-    q = nets.critic.apply(critic, same_obs, same_action, task)
+    mean, _ = actor_apply(actor, same_obs, task)
+    q = critic_apply(critic, same_obs, same_action, task)
     assert not np.allclose(mean[0], mean[1], atol=1e-5)
     assert not np.allclose(q[:, 0], q[:, 2], atol=1e-5)
     np.testing.assert_allclose(mean[0], mean[3], rtol=1e-6)
@@ -190,4 +193,4 @@ def test_per_task_losses_match_a_loop_over_tasks():
     actor, critic = random_params(nets, obs, action, task)
     _, target = random_params(nets, obs, action, task, seed=1)
     state = state_of(actor, critic, target, discrete=False)
-    assert_losses_match_a_loop_over_tasks(nets, state, discrete=False)
+    assert_losses_match_a_loop_over_tasks(nets, state, False, np_actor, np_critic)

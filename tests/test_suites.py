@@ -32,27 +32,31 @@ def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path, no_evaluation)
     """Discrete SAC under CAMRL's curriculum mode on three of the MiniGrid tasks with MRCL
     (every op dispatches alone here: nine would take minutes): the epoch trains each task
     alone, masked actions never reach Dynamic-Obstacles (its adapter raises on one), and the
-    teacher's state is logged. Evaluation is skipped: the hardest variants run up to 2560
-    steps, far too slow with jit disabled (the adapter tests cover evaluation)."""
+    teacher's state is logged. The smallest run with a curriculum epoch: no warm-up, one epoch
+    after a prefill of one batch (the warm-up's parallel epochs are tested on the fake suite).
+    Evaluation is skipped: the hardest variants run up to 2560 steps, far too slow with jit
+    disabled (the adapter tests cover evaluation)."""
     tasks = tuple(MINIGRID9_TASKS[i] for i in (1, 2, 3))  # DoorKey, Dynamic-Obstacles, Empty
     env = MiniGridTaskEnv(tasks, seed=0, curriculum="mrcl")
     camrl = CAMRLConfig(
-        warmup_epochs=1, always_curriculum=True, fw_iters=2, mutual_pairs=1, mutual_horizon=3
+        warmup_epochs=0, always_curriculum=True, fw_iters=2, mutual_pairs=1, mutual_horizon=3
     )
     cfg = tiny_train_config(
         tasks="minigrid9",
         algo="camrl",
         camrl=camrl,
+        epochs=1,
         steps_per_epoch=2,
         update_every=2,
+        prefill=8,
         out=str(tmp_path / "mg"),
     )
     run = records(train(cfg, env=env))
-    assert [r["mode"] for r in run] == ["parallel", "curriculum"]
-    assert sorted(run[1]["order"]) == [0, 1, 2]
+    assert [r["mode"] for r in run] == ["curriculum"]
+    assert sorted(run[0]["order"]) == [0, 1, 2]
     dist = np.array(run[0]["mrcl_distribution"][0])  # DoorKey: 5x5 -> 6x6 -> 8x8 -> 16x16
     assert dist.shape == (4,) and dist.argmax() == 0
-    assert np.isfinite(run[1]["actor_loss"]).all()
+    assert np.isfinite(run[0]["actor_loss"]).all()
 
 
 def test_atari_sac_run_with_the_conv_torso(tmp_path, no_evaluation):

@@ -1,4 +1,8 @@
-"""Trainer: run directory contents, truncation handling, determinism, NaN detection."""
+"""Trainer: run directory contents, truncation handling, determinism, NaN detection.
+
+Run op by op (JAX_DISABLE_JIT=1), so the runs are short (`short`): epochs of 2 steps, one update
+call of 2 updates each.
+"""
 
 from __future__ import annotations
 
@@ -15,12 +19,17 @@ from camrl_jax.config import MAX_REPLAY_PER_TASK, replay_capacity_for
 from camrl_jax.train import NonFiniteError, Trainer, train
 
 
+def short(**changes):
+    """`tiny_train_config` with epochs of 2 env steps and 2 updates per task."""
+    return tiny_train_config(**{"steps_per_epoch": 2, "update_every": 2, **changes})
+
+
 def read_metrics(run_dir):
     return [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
 
 
 def test_run_writes_the_run_directory(tmp_path):
-    run_dir = train(tiny_train_config(out=str(tmp_path / "run")), env=FakeTaskEnv())
+    run_dir = train(short(out=str(tmp_path / "run")), env=FakeTaskEnv())
     assert {"config.json", "metrics.jsonl", "results.md", "results.csv", "tb"} <= {
         p.name for p in run_dir.iterdir()
     }
@@ -31,7 +40,7 @@ def test_run_writes_the_run_directory(tmp_path):
         for key in ("critic_loss", "actor_loss", "alpha", "train_return", "eval_return"):
             assert len(r[key]) == 3
         assert np.isfinite(r["critic_loss"]).all()
-    assert [r["env_steps"] for r in records] == [16 + 8, 16 + 2 * 8]
+    assert [r["env_steps"] for r in records] == [16 + 2, 16 + 2 * 2]
     config = json.loads((run_dir / "config.json").read_text())
     assert config["task_names"] == ["fake-0", "fake-1", "fake-2"]
     assert config["config"]["algo"] == "sac"
@@ -74,7 +83,7 @@ def test_run_writes_the_run_directory(tmp_path):
 
 
 def test_finished_run_directory_is_resumed_not_overwritten(tmp_path):
-    cfg = tiny_train_config(out=str(tmp_path / "run"), epochs=1)
+    cfg = short(out=str(tmp_path / "run"), epochs=1)
     run_dir = train(cfg, env=FakeTaskEnv())
     before = (run_dir / "metrics.jsonl").read_text()
     train(cfg, env=FakeTaskEnv())  # resumes after its last epoch: nothing left to train
@@ -100,7 +109,7 @@ def test_truncated_steps_are_stored_as_non_terminal_with_the_final_obs():
 
 def test_same_seed_gives_identical_parameters():
     def params(seed):
-        trainer = Trainer(tiny_train_config(seed=seed), env=FakeTaskEnv())
+        trainer = Trainer(short(seed=seed), env=FakeTaskEnv())
         trainer.prefill()
         trainer.train_epoch()
         return jax.device_get(trainer.state.actor_params)
@@ -114,9 +123,9 @@ def test_same_seed_gives_identical_parameters():
 def test_nan_reward_stops_the_run_naming_task_and_keeps_metrics(tmp_path):
     # eval_every=2: no evaluation after epoch 0 (its steps would be the first NaN ones, and an
     # evaluation's NaN stops the run too, tests/test_evaluate.py); epoch 1's first step is
-    cfg = tiny_train_config(out=str(tmp_path / "run"), epochs=3, ckpt_every=1, eval_every=2)
+    cfg = short(out=str(tmp_path / "run"), epochs=3, ckpt_every=1, eval_every=2)
     with pytest.raises(NonFiniteError, match=r"non-finite reward in task 'fake-1' after"):
-        train(cfg, env=FakeTaskEnv(nan_after=16 + 8))
+        train(cfg, env=FakeTaskEnv(nan_after=16 + 2))
     records = read_metrics(tmp_path / "run")
     assert [r["epoch"] for r in records] == [0]
     with Checkpointer(tmp_path / "run") as checkpointer:  # the last checkpoint is intact
@@ -126,7 +135,7 @@ def test_nan_reward_stops_the_run_naming_task_and_keeps_metrics(tmp_path):
 def test_diverging_loss_stops_the_run_naming_task_and_quantity(tmp_path):
     from camrl_jax.config import SACConfig
 
-    cfg = tiny_train_config(
+    cfg = short(
         out=str(tmp_path / "run"), epochs=2, sac=SACConfig(hidden=(16, 16), batch_size=8, lr=1e30)
     )
     with pytest.raises(NonFiniteError, match=r"non-finite (critic_loss|q_mean) in task 'fake-"):
@@ -146,18 +155,6 @@ def test_default_replay_capacity_stays_under_the_memory_budget():
     short = TrainConfig(epochs=2, prefill=100)
     assert replay_capacity_for(short, 10, per) == 100 + 2 * 500
     assert replay_capacity_for(TrainConfig(replay_capacity=777), 10, per) == 777
-
-
-@pytest.mark.slow
-def test_smoke_on_metaworld_subset(tmp_path):
-    """A real Meta-World run, jitted: its evaluation episode is 500 steps of the policy."""
-    cfg = tiny_train_config(tasks="mt1", out=str(tmp_path / "mw"), epochs=1)
-    with jax.disable_jit(False):
-        run_dir = train(cfg)
-    record = read_metrics(run_dir)[0]
-    assert len(record["eval_return"]) == 1 and record["eval_success"][0] in (0.0, 1.0)
-    assert np.isfinite(record["eval_return"][0])
-    assert "reach-v3" in (run_dir / "results.md").read_text()
 
 
 def test_checkpoint_cadence():

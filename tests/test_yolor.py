@@ -59,7 +59,7 @@ def reference(params, x, task, log_std_range=None, implicit=True):
 
 def critic_reference(critic, obs, action, task, implicit=True):
     """Both critics from their own parameter slices: `[2, N]`."""
-    x = jnp.concatenate([obs, action], axis=-1)
+    x, critic = np.concatenate([obs, action], axis=-1), jax.device_get(critic)
     one = lambda k: {"params": twin_slice(critic, k)["params"]["VmapYOLORQ_0"]}
     return np.stack([reference(one(k), x, task, implicit=implicit)[:, 0] for k in range(2)])
 
@@ -177,4 +177,5 @@ def test_per_task_losses_match_a_loop_over_tasks(initialised):
     actor = with_implicit(actor, ["ImplicitMLP_0"], seed=1)
     critic, target = with_implicit(critic, path, seed=2), with_implicit(critic, path, seed=3)
     state = state_of(actor, critic, target, discrete=False)
-    assert_losses_match_a_loop_over_tasks(nets, state, discrete=False)
+    np_actor = lambda params, obs, task: reference(params, obs, task, (-5.0, 1.0))
+    assert_losses_match_a_loop_over_tasks(nets, state, False, np_actor, critic_reference)
