@@ -171,13 +171,20 @@ def test_common_and_independent_initialisation():
     chex.assert_trees_all_equal(common.critic_params, common.target_critic_params)
 
 
-def l2_regulariser(decoupled: bool, loss_scale: float = 0.0) -> ActorRegulariser:
-    """`c = loss_scale`, penalty `s ||w||^2` with `s = reg_inputs`."""
+def l2_regulariser(decoupled: bool) -> ActorRegulariser:
+    """`c` and penalty `s ||w||^2` from `reg_inputs = (c, s)` (`reg`)."""
     return ActorRegulariser(
-        loss_scale=lambda s: jnp.float32(loss_scale),
-        penalty=lambda params, s: s * sum(jnp.sum(x**2) for x in jax.tree.leaves(params)),
+        loss_scale=lambda inputs: inputs[0],
+        penalty=lambda params, inputs: (
+            inputs[1] * sum(jnp.sum(x**2) for x in jax.tree.leaves(params))
+        ),
         decoupled=decoupled,
     )
+
+
+def reg(s, c=0.0):
+    """The `reg_inputs` of `l2_regulariser`: loss scale `c`, penalty scale `s`."""
+    return jnp.float32(c), jnp.float32(s)
 
 
 HOOKED = {d: make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(d)) for d in (True, False)}
@@ -203,7 +210,7 @@ def test_decoupled_penalty_moves_a_zero_gradient_coordinate_by_exactly_lr_times_
     state, s, lr, update = initial_state(), 0.5, TINY_SAC.lr, HOOKED_UPDATE[True]
     expected = kernel_row0(state)
     for step in range(2):
-        state, _ = update(state, dead_input_batch(step), jax.random.key(9), jnp.float32(s))
+        state, _ = update(state, dead_input_batch(step), jax.random.key(9), reg(s))
         expected = expected - lr * (2 * s * expected)
         np.testing.assert_allclose(kernel_row0(state), expected, rtol=1e-6)
     mu = state.actor_opt_state[0].mu["params"]["MLP_0"]["Dense_0"]["kernel"][0]
@@ -215,7 +222,7 @@ def test_penalty_through_adam_moves_a_zero_gradient_coordinate_at_the_full_learn
     even a tiny penalty moves the coordinate by about `lr` (the damage SPEC section 6 names)."""
     state, s, lr = initial_state(), 1e-7, TINY_SAC.lr
     before = kernel_row0(state)
-    state, _ = HOOKED_UPDATE[False](state, dead_input_batch(0), jax.random.key(9), jnp.float32(s))
+    state, _ = HOOKED_UPDATE[False](state, dead_input_batch(0), jax.random.key(9), reg(s))
     g = 2 * s * before
     np.testing.assert_allclose(kernel_row0(state), before - lr * g / (np.abs(g) + 1e-8), rtol=1e-5)
     assert np.abs(kernel_row0(state) - before).max() > 0.5 * lr
@@ -227,17 +234,16 @@ def test_regulariser_metrics_and_only_the_actor_moves():
     s0, m0 = UPDATE(state, batch, key)
     for decoupled in (True, False):
         hooked = HOOKED_UPDATE[decoupled]
-        s1, _ = hooked(state, batch, key, jnp.float32(0.0))
+        s1, _ = hooked(state, batch, key, reg(0.0))
         chex.assert_trees_all_close(s0, s1)  # a zero regulariser is plain SAC
-        s2, m2 = hooked(state, batch, key, jnp.float32(10.0))
+        s2, m2 = hooked(state, batch, key, reg(10.0))
         expected = 10.0 * sum(jnp.sum(x**2) for x in jax.tree.leaves(state.actor_params))
         np.testing.assert_allclose(m2["regulariser"], expected, rtol=1e-5)
         np.testing.assert_allclose(m2["actor_loss"], m0["actor_loss"], rtol=1e-6)  # plain L(w)
         chex.assert_trees_all_close(s2.critic_params, s0.critic_params)  # critic untouched
         assert not np.allclose(kernel_row0(s2), kernel_row0(s0))
     # a loss scale c alone: Omega's gradient is c grad L, the ratio is c; the penalty adds c L
-    scaled = make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(True, loss_scale=0.25))
-    _, m3 = jax.jit(scaled.update)(state, batch, key, jnp.float32(0.0))
+    _, m3 = HOOKED_UPDATE[True](state, batch, key, reg(0.0, c=0.25))
     np.testing.assert_allclose(m3["omega_grad_ratio"], 0.25, rtol=1e-5)
     np.testing.assert_allclose(m3["omega_pull_ratio"], 0.0, atol=1e-7)
     np.testing.assert_allclose(m3["regulariser"], 0.25 * m0["actor_loss"], rtol=1e-5)
