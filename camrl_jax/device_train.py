@@ -24,7 +24,7 @@ from camrl_jax.camrl.curriculum import make_task_update
 from camrl_jax.camrl.trainer import CAMRLTrainer
 from camrl_jax.evaluate import check_finite
 from camrl_jax.sharding import shard_tasks
-from camrl_jax.train import Trainer
+from camrl_jax.trainer import Trainer
 
 
 def _swap_steps_and_tasks(tree):

@@ -15,7 +15,7 @@ import numpy as np
 from camrl_jax.agent import Agent
 from camrl_jax.algorithms import make_learner
 from camrl_jax.baselines.ac import Rollout
-from camrl_jax.train import Trainer
+from camrl_jax.trainer import Trainer
 
 
 class OnPolicyTrainer(Trainer):

@@ -31,7 +31,7 @@ from camrl_jax.config import TrainConfig
 from camrl_jax.envs import TaskEnv
 from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, check_finite, too_many_crashes
 from camrl_jax.sac import sac_agent
-from camrl_jax.train import Trainer
+from camrl_jax.trainer import Trainer
 
 
 class CAMRLTrainer(Trainer):
