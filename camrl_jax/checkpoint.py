@@ -33,7 +33,6 @@ import orbax.checkpoint as ocp
 from camrl_jax import distributed
 from camrl_jax.config import config_differences
 
-DEFAULT_IGNORE = ("epochs", "out", "progress")  # config fields a resumed run may change
 COMMIT_FILE = "commit_success.txt"  # what orbax writes last, before the rename
 TRASH = ".trash"  # old steps are renamed here, then deleted
 TMP_SUFFIX = ".orbax-checkpoint-tmp"  # orbax's name for a step folder being written
@@ -277,13 +276,14 @@ def _decode(value):
 def check_compatible(
     saved_config: Mapping | Any,
     config: Mapping | Any,
-    ignore: Iterable[str] = DEFAULT_IGNORE,
+    ignore: Iterable[str],
     defaults: Mapping | Any | None = None,
 ) -> None:
     """Raise `CheckpointMismatchError` naming every field (dotted: `sac.batch_size`) whose value
     differs between the checkpoint's config and this run's, except `ignore`d fields (a name
-    ignores its sub-fields too); `camrl_jax.config.config_differences` compares them (a field
-    the checkpoint lacks takes its value in `defaults`)."""
+    ignores its sub-fields too; a resume ignores `config.RESUMABLE_FIELDS`);
+    `camrl_jax.config.config_differences` compares them (a field the checkpoint lacks takes
+    its value in `defaults`)."""
     differ = [
         f"{name}: saved {saved!r}, now {now!r}"
         for name, saved, now in config_differences(saved_config, config, ignore, defaults)

@@ -21,6 +21,8 @@ CURRICULA = ("", "mrcl", "none")
 # The replay buffer may use at most this much memory by default (all tasks together).
 DEFAULT_REPLAY_BUDGET_BYTES = 2 * 1024**3
 MAX_REPLAY_PER_TASK = 1_000_000
+# Config fields a resumed run may change (the rest must equal the checkpoint's).
+RESUMABLE_FIELDS = ("epochs", "out", "progress", "ckpt_every", "devices")
 
 
 class ConfigError(ValueError):

@@ -281,11 +281,35 @@ def _timed_cores(fn, seconds: float, meter: _CoreMeter) -> tuple[int, float, flo
     return calls, elapsed, (meter.cpu_seconds() - start_cpu) / elapsed
 
 
-def bench_train(args) -> dict:
-    import os
-
+def _time_parts(trainer, args, meter: _CoreMeter, alone: bool) -> dict:
+    """Through the parts' public interfaces: with `alone`, the env's steps and the learner's
+    update each by itself; then the learner's chunks driven by the env loop."""
     import jax
     import numpy as np
+
+    learner, loop, env, out = trainer.learner, trainer.loop, trainer.env, {}
+    trainer.prefill()
+    if alone:
+        rng = np.random.default_rng(0)
+        out["env"] = _timed_cores(lambda: env.step(env.random_actions(rng)), args.seconds, meter)
+        update = jax.jit(learner.make_update)
+
+        def run_update():
+            learner.state, m = update(learner.state, learner.replay, jax.random.key(0))
+            jax.block_until_ready(m)
+
+        out["update"] = _timed_cores(run_update, args.seconds, meter)
+        trainer.obs = env.reset()
+    loop.parallel_epoch()  # warm-up, and the next epoch's start (acting refreshed)
+    out["chunk"] = _timed_cores(lambda: learner.train_chunk(loop), args.seconds, meter)
+    learner.fetch_updates()  # the last update (overlap), outside the timing
+    return out
+
+
+def bench_train(args) -> dict:
+    """A host-stepped run's parts: the env alone, the learner's update alone, and the chunks of
+    the env loop with and without overlap (one trainer each)."""
+    import os
 
     from camrl_jax.config import TrainConfig
     from camrl_jax.train import Trainer
@@ -293,35 +317,23 @@ def bench_train(args) -> dict:
     cfg = TrainConfig(
         tasks=args.tasks, envs=args.envs, prefill=args.prefill, progress=False, epochs=1000
     )
-    trainer = Trainer(cfg)
-    meter = _CoreMeter()
-    try:
-        num_tasks, utd = trainer.num_tasks, cfg.updates_per_step
-        trainer.prefill()
-        rng = np.random.default_rng(0)
-        env_calls, env_s, env_cores = _timed_cores(
-            lambda: trainer.env.step(trainer.env.random_actions(rng)), args.seconds, meter
-        )
-
-        def update():
-            trainer.state, m = trainer._update(trainer.state, trainer.replay, jax.random.key(0))
-            jax.block_until_ready(m)
-
-        upd_calls, upd_s, upd_cores = _timed_cores(update, args.seconds, meter)
-        rates = {}
-        for overlap in (True, False):
-            trainer.cfg = cfg.replace(overlap=overlap)
-            trainer.obs = trainer.env.reset()
-            trainer.parallel_epoch()  # warm-up, and the next epoch's start (acting refreshed)
-
-            def chunk():
-                trainer.train_chunk()
-
-            calls, elapsed, cores = _timed_cores(chunk, args.seconds, meter)
-            trainer.fetch_updates()  # the last update (overlap), outside the timing
-            rates[overlap] = (calls * cfg.update_every * num_tasks / elapsed, cores)
-    finally:
-        trainer.close()
+    meter, rates = _CoreMeter(), {}
+    for overlap in (True, False):
+        trainer = Trainer(cfg.replace(overlap=overlap))
+        try:
+            num_tasks, utd = trainer.num_tasks, cfg.updates_per_step
+            devices, replay_bytes = trainer.mesh.devices.size, trainer.learner.replay_bytes
+            acting = str(trainer.learner.policies.device)
+            timed = _time_parts(trainer, args, meter, alone=overlap)
+        finally:
+            trainer.close()
+        if overlap:
+            (env_calls, env_s, env_cores), (upd_calls, upd_s, upd_cores) = (
+                timed["env"],
+                timed["update"],
+            )
+        calls, elapsed, cores = timed["chunk"]
+        rates[overlap] = (calls * cfg.update_every * num_tasks / elapsed, cores)
     env_only = env_calls * num_tasks / env_s
     update_only = upd_calls * cfg.update_every * utd * num_tasks / upd_s / utd
     (end_to_end, e2e_cores), (sequential, seq_cores) = rates[True], rates[False]
@@ -332,8 +344,8 @@ def bench_train(args) -> dict:
         "tasks": args.tasks,
         "envs": args.envs,
         "num_tasks": num_tasks,
-        "devices": trainer.mesh.devices.size,
-        "acting_device": str(trainer._acting_device),
+        "devices": devices,
+        "acting_device": acting,
         "update_every": cfg.update_every,
         "env_steps_per_s": round(end_to_end, 1),
         "sequential_steps_per_s": round(sequential, 1),
@@ -347,7 +359,7 @@ def bench_train(args) -> dict:
         "end_to_end_cores": round(e2e_cores, 2),
         "sequential_cores": round(seq_cores, 2),
         "cpu_bound_ceiling_steps_per_s": round(machine_cores / core_s_per_step, 1),
-        "replay_bytes": trainer.replay_bytes,
+        "replay_bytes": replay_bytes,
         **_peak_memory_mb(),
     }
 
@@ -369,12 +381,12 @@ def bench_brax(args) -> dict:
     device = make_trainer(cfg, make_brax_env(args.tasks, seed=0))
     num_tasks = device.env.num_tasks
     device.prefill()
-    epoch_calls, epoch_s = _timed(device.parallel_epoch, args.seconds)
+    epoch_calls, epoch_s = _timed(device.loop.parallel_epoch, args.seconds)
     on_device = epoch_calls * cfg.steps_per_epoch * num_tasks / epoch_s
 
     host = make_trainer(cfg.replace(on_device=False), make_brax_env(args.tasks, seed=0))
     host.prefill()
-    chunk_calls, chunk_s = _timed(host.train_chunk, args.seconds)
+    chunk_calls, chunk_s = _timed(lambda: host.learner.train_chunk(host.loop), args.seconds)
     host_loop = chunk_calls * cfg.update_every * num_tasks / chunk_s
 
     rng = np.random.default_rng(0)

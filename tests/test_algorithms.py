@@ -119,7 +119,7 @@ def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
 def record_first_update(trainer) -> dict:
     """Wrap the trainer's jitted update call so that its first call is kept: the state and
     key it got, the replay buffer (a copy: the next insert donates it) and the state it gave."""
-    update, first = trainer._update, {}
+    update, first = trainer.learner._update, {}
 
     def recording(state, replay, key):
         new_state, metrics = update(state, replay, key)
@@ -128,7 +128,7 @@ def record_first_update(trainer) -> dict:
             first.update(state=state, replay=replay_copy, key=key, new_state=new_state)
         return new_state, metrics
 
-    trainer._update = recording
+    trainer.learner._update = recording
     return first
 
 

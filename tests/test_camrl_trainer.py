@@ -10,9 +10,8 @@ import pytest
 from conftest import FakeTaskEnv, task, tiny_train_config
 
 from camrl_jax.camrl.indicator import choose_mode
-from camrl_jax.camrl.trainer import CAMRLTrainer
 from camrl_jax.config import CAMRLConfig, preset
-from camrl_jax.train import train
+from camrl_jax.train import Trainer, train
 
 
 def camrl_config(**camrl_changes):
@@ -77,7 +76,7 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
     on the same trainer, a mutual evaluation mid-episode and one task's transitions."""
     cfg = camrl_config(similarity="embedding").replace(out=str(tmp_path / "run"), epochs=3)
     K = cfg.steps_per_epoch
-    trainer = CAMRLTrainer(cfg, env=StepCounter())
+    trainer = Trainer(cfg, env=StepCounter())
     try:
         run_dir = trainer.run(tmp_path / "run")
         # SPEC section 7: a mutual evaluation restores the evaluated tasks' env state,
@@ -85,7 +84,7 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
         # task is 2 steps into its 6-step episode; the pairs' episodes run to the time limit.
         before = (trainer.env.get_state(), trainer.obs.copy(), list(trainer.stats.running))
         assert before[0]["t"] == [2, 2, 2]  # mid-episode: a missing restore would show
-        record = trainer.mutual_evaluation()
+        record = trainer.schedule.mutual_evaluation()
         assert record["mutual_eval_steps"] == 3 * 2 * 6  # every episode ran to its time limit
         state, obs, running = trainer.env.get_state(), trainer.obs, list(trainer.stats.running)
         assert state["obs"] == before[0]["obs"] and state["t"] == before[0]["t"]
@@ -93,7 +92,7 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
         assert running == before[2]
         # one task's transitions (3 steps, before its time limit) chain obs to next_obs, and
         # its current observation moves on
-        batch = trainer.collect_task(1, 3)
+        batch = trainer.loop.collect_task(1, 3, trainer.schedule.task.act)
         assert batch.obs.shape == (3, 5) and batch.action.shape == (3, 2)
         np.testing.assert_allclose(batch.next_obs[:-1], batch.obs[1:])
         assert not np.allclose(batch.obs[0], batch.obs[1])
@@ -165,7 +164,7 @@ def test_presets_and_their_errors():
 
 def test_prior_mt10_needs_its_tasks():
     with pytest.raises(ValueError, match="prior 'mt10' has no rank for task"):
-        CAMRLTrainer(camrl_config(prior="mt10"), env=FakeTaskEnv())
+        Trainer(camrl_config(prior="mt10"), env=FakeTaskEnv())
 
 
 def test_position_step_compiles_once_over_a_real_run():
@@ -175,11 +174,12 @@ def test_position_step_compiles_once_over_a_real_run():
     import jax
 
     with jax.disable_jit(False):
-        trainer = CAMRLTrainer(camrl_config(always_curriculum=True), env=FakeTaskEnv())
+        trainer = Trainer(camrl_config(always_curriculum=True), env=FakeTaskEnv())
         trainer.prefill()
         for epoch in range(3):
             trainer.train_epoch(epoch)
-        assert trainer._position.trace_counter.n == 1 and trainer._position._cache_size() == 1
+        position = trainer.schedule._position
+        assert position.trace_counter.n == 1 and position._cache_size() == 1
 
 
 def test_single_task_camrl_is_sac_record_for_record(tmp_path):

@@ -28,7 +28,7 @@ from camrl_jax.checkpoint import (
     rng_state,
     set_rng_state,
 )
-from camrl_jax.config import SACConfig, TrainConfig
+from camrl_jax.config import RESUMABLE_FIELDS, SACConfig, TrainConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TMP_SUFFIX = ".orbax-checkpoint-tmp"
@@ -92,7 +92,7 @@ def test_round_trip_arrays_keys_and_host_state(tmp_path):
     fresh = np.random.default_rng(0)
     set_rng_state(fresh, restored_host["np_rng"])
     np.testing.assert_array_equal(fresh.normal(size=5), expected)
-    check_compatible(restored_host["config"], TrainConfig())  # tuples came back as lists
+    check_compatible(restored_host["config"], TrainConfig(), ())  # tuples came back as lists
 
 
 def test_keep_retention_and_latest_step(tmp_path):
@@ -188,16 +188,16 @@ def test_check_compatible_names_every_field():
         tasks="mt3", epochs=3, out="elsewhere", sac=SACConfig(batch_size=64, hidden=(8,))
     )
     with pytest.raises(CheckpointMismatchError) as info:
-        check_compatible(saved, dataclasses.asdict(now))
+        check_compatible(saved, dataclasses.asdict(now), RESUMABLE_FIELDS)
     message = str(info.value)
     assert "3 fields" in message
     assert "sac.batch_size: saved 128, now 64" in message
     assert "sac.hidden: saved [128, 64, 32, 16], now [8]" in message
     assert "tasks: saved 'mt10', now 'mt3'" in message
-    assert "epochs" not in message and "out" not in message
+    assert "epochs" not in message and "out" not in message  # a resume may change them
     check_compatible(saved, now, ignore=("tasks", "sac", "epochs", "out"))
     with pytest.raises(CheckpointMismatchError, match=r"extra: saved \(absent\), now 1"):
-        check_compatible({"a": 1}, {"a": 1, "extra": 1})
+        check_compatible({"a": 1}, {"a": 1, "extra": 1}, ())
 
 
 def test_restore_with_other_shapes_names_the_arrays(tmp_path):

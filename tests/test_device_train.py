@@ -21,10 +21,8 @@ from conftest import tiny_train_config
 from fake_device_env import fake_device_task_env
 from jax.sharding import NamedSharding, PartitionSpec
 
-from camrl_jax.camrl.trainer import CAMRLTrainer
 from camrl_jax.checkpoint import Checkpointer, abstract
 from camrl_jax.config import CAMRLConfig
-from camrl_jax.device_train import OnDeviceCAMRLTrainer, OnDeviceTrainer
 from camrl_jax.train import WALL_CLOCK_FIELDS, Trainer, make_trainer, train
 
 
@@ -71,24 +69,25 @@ def host_copy(x) -> np.ndarray:
     return np.array(jax.random.key_data(x) if typed_key else x)
 
 
-def pair(host_cls, device_cls, config):
-    """A host-driven and an on-device trainer; the host one starts from the device one's
-    prefilled buffer and env state (their prefills draw random actions differently)."""
-    device = device_cls(config, fake_device_task_env())
-    host = host_cls(config, fake_device_task_env())
+def pair(config):
+    """A host-driven and an on-device trainer of `config`; the host one starts from the device
+    one's prefilled buffer and env state (their prefills draw random actions differently)."""
+    device = Trainer(config, fake_device_task_env())
+    host = Trainer(config.replace(on_device=False), fake_device_task_env())
+    assert (host.loop.kind, device.loop.kind) == ("host", "device")
     device.prefill()
     host.replay = jax.tree.map(lambda x: x.copy(), device.replay)
     host.env.env_state = jax.tree.map(lambda x: x.copy(), device.env.env_state)
     host.env._key = device.env._key
     host.obs = np.array(host.env.env_state.obs)
-    host.env_steps = device.env_steps
-    host.stats = copy.deepcopy(device.stats)  # the episodes running since the prefill
+    host.ctx.env_steps = device.ctx.env_steps
+    host.ctx.stats = copy.deepcopy(device.stats)  # the episodes running since the prefill
     return host, device
 
 
 def test_on_device_parallel_epoch_equals_the_host_driven_epoch():
     # The on-device epoch acts with the newest parameters, as the host loop without overlap.
-    host, device = pair(Trainer, OnDeviceTrainer, cfg(algo="sac"))
+    host, device = pair(cfg(algo="sac"))
     rec_host, rec_device = host.train_epoch(0), device.train_epoch(0)
     # the epoch (rows 16..23) crossed episode ends: task 0 terminated, tasks 1, 2 truncated
     data = device.replay.data
@@ -99,11 +98,12 @@ def test_on_device_parallel_epoch_equals_the_host_driven_epoch():
     assert_close(host.env.env_state.obs, device.env.env_state.obs)
     np.testing.assert_allclose(rec_host["critic_loss"], rec_device["critic_loss"], rtol=2e-4)
     np.testing.assert_allclose(rec_host["train_return"], rec_device["train_return"], rtol=2e-4)
-    assert (host.act_calls, host.update_calls) == (device.act_calls, device.update_calls)
+    counters = lambda trainer: (trainer.ctx.act_calls, trainer.ctx.update_calls)
+    assert counters(host) == counters(device)
 
 
 def test_on_device_curriculum_epoch_equals_the_host_driven_epoch():
-    host, device = pair(CAMRLTrainer, OnDeviceCAMRLTrainer, cfg(algo="camrl"))
+    host, device = pair(cfg(algo="camrl"))
     rec_host, rec_device = host.train_epoch(0), device.train_epoch(0)
     assert rec_host["mode"] == rec_device["mode"] == "curriculum"
     assert rec_host["order"] == rec_device["order"]
@@ -123,22 +123,23 @@ def test_brax_suites_train_on_device_by_default():
 
     env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
     trainer = make_trainer(cfg(algo="sac"), env)
-    assert type(trainer) is OnDeviceTrainer
+    assert (trainer.loop.kind, trainer.schedule.kind) == ("device", "parallel")
     split = NamedSharding(trainer.mesh, PartitionSpec("tasks"))
     leaves = jax.tree.leaves(trainer.env.env_state)
     assert len(leaves) > 4 and all(x.sharding == split for x in leaves)
-    assert type(make_trainer(cfg(algo="sac", on_device=False), env)) is Trainer
+    assert make_trainer(cfg(algo="sac", on_device=False), env).loop.kind == "host"
 
 
 def test_pure_jax_envs_train_on_device_by_default():
     env = fake_device_task_env()
-    assert type(make_trainer(cfg(algo="sac"), env)) is OnDeviceTrainer
-    assert type(make_trainer(cfg(algo="camrl"), env)) is OnDeviceCAMRLTrainer
-    assert type(make_trainer(cfg(algo="camrl", on_device=False), env)) is CAMRLTrainer
+    kinds = lambda trainer: (trainer.loop.kind, trainer.schedule.kind)
+    assert kinds(make_trainer(cfg(algo="sac"), env)) == ("device", "parallel")
+    assert kinds(make_trainer(cfg(algo="camrl"), env)) == ("device", "camrl")
+    assert kinds(make_trainer(cfg(algo="camrl", on_device=False), env)) == ("host", "camrl")
 
 
 def test_on_device_evaluation_equals_the_host_evaluation_and_leaves_training_alone():
-    host, device = pair(Trainer, OnDeviceTrainer, cfg(algo="sac"))
+    host, device = pair(cfg(algo="sac"))
     key, state = device.env._key, jax.tree.map(host_copy, device.env.env_state)
     on_device = device.evaluate(2)
     on_host = host.evaluate(2)
@@ -198,7 +199,7 @@ def test_on_device_camrl_run_switches_mode_and_resumes_exactly(tmp_path, capsys)
     assert final["replay"].size.tolist() == [32] * 3 and final["replay"].pointer[0] == 16
     assert_bitwise_equal(final, final_arrays(parts, run(parts, 4)))
     # 4 prefill chunks, 2 epochs, 6 positions and 4 evaluations: one compilation each
-    for name in ("random_chunk", "epoch", "train_task", "_evaluate_impl"):
+    for name in ("_random_chunk", "_epoch_impl", "train_task", "_evaluate_impl"):
         assert compiles[f"jit({name})"] == 1, name
 
 

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 from conftest import FakeTaskEnv, tiny_train_config
 
-from camrl_jax.camrl.trainer import CAMRLTrainer
 from camrl_jax.checkpoint import Checkpointer
 from camrl_jax.config import CAMRLConfig
 from camrl_jax.envs.base import StepResult, TaskEnv
@@ -252,7 +251,7 @@ def state_of(trainer: Trainer) -> dict:
         "succeeded": trainer.stats.succeeded.copy(),
         "finished": [list(r) for r in trainer.stats.returns],
         "replay": [np.array(x) for x in jax.tree.leaves(trainer.replay)],
-        "counters": (trainer.env_steps, trainer.act_calls, trainer.update_calls),
+        "counters": (trainer.ctx.env_steps, trainer.ctx.act_calls, trainer.ctx.update_calls),
     }
 
 
@@ -415,11 +414,12 @@ class CrashingFakeEnv(FakeTaskEnv):
 def test_a_mutual_evaluation_episode_cut_short_by_a_crash_is_run_again():
     env = CrashingFakeEnv(horizon=4)
     config = camrl_config(Path("unused"), mutual_episodes=2, mutual_horizon=10)
-    trainer = CAMRLTrainer(config, env=env)
-    p, steps = trainer.policy_on_task(0, 2)  # deterministic: every episode the same
+    trainer = Trainer(config, env=env)
+    act = trainer.schedule._act_deterministic
+    p, steps = trainer.loop.policy_on_task(0, 2, act)  # deterministic: every episode the same
     assert steps == 2 * 4
     env.crash_in = 2  # the 2nd step of the first episode
-    p_crashed, steps_crashed = trainer.policy_on_task(0, 2)
+    p_crashed, steps_crashed = trainer.loop.policy_on_task(0, 2, act)
     assert env.restarts.tolist() == [0, 0, 1]
     assert p_crashed == p  # not (its 1st step's reward + 0 + a whole episode's) / 2
     assert steps_crashed == 2 + 2 * 4
@@ -451,16 +451,15 @@ def test_a_nan_reward_in_the_on_device_evaluation_stops_the_run():
     import jax.numpy as jnp
     from fake_device_env import fake_device_task_env
 
-    from camrl_jax.device_train import OnDeviceTrainer
-
     with jax.disable_jit(False):
-        trainer = OnDeviceTrainer(tiny_train_config(), fake_device_task_env())
-        step = trainer.device_env.step
+        trainer = Trainer(tiny_train_config(), fake_device_task_env())
+        assert trainer.loop.kind == "device"
+        step = trainer.loop.device_env.step
 
         def nan_step(state, action):
             state, out = step(state, action)
             return state, out._replace(reward=out.reward.at[1].set(jnp.nan))
 
-        trainer.device_env = trainer.device_env._replace(step=nan_step)
+        trainer.loop.device_env = trainer.loop.device_env._replace(step=nan_step)
         with pytest.raises(NonFiniteError, match=r"reward in task 'fake-1' during evaluation \("):
             trainer.evaluate(1)

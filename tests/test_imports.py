@@ -86,16 +86,19 @@ def test_the_graph_sees_function_level_and_package_imports() -> None:
     assert "camrl_jax.config" in graph["camrl_jax.cli"]
 
 
-# The trainer hierarchy's circle: `train.make_trainer` picks among subclasses of the base
-# class that lives in `train.py` itself. Known, and to be removed by the loop's redesign; any
-# other circle fails.
-KNOWN = [
-    ["camrl_jax.camrl.trainer", "camrl_jax.device_train", "camrl_jax.on_policy", "camrl_jax.train"]
-]
-
-
 def test_no_import_circle_in_the_package() -> None:
-    assert [c for c in circles(package_imports()) if c not in KNOWN] == []
+    assert circles(package_imports()) == []
+
+
+def test_camrl_imports_neither_the_loop_nor_the_envs() -> None:
+    """Algorithm 1 (`camrl/schedule.py`) drives the loop it is given; only the loop side
+    (`camrl_jax.train`) imports `camrl/`."""
+    graph = package_imports()
+    for module in (m for m in graph if m.startswith("camrl_jax.camrl")):
+        bad = [d for d in graph[module] if d.startswith(("camrl_jax.loop", "camrl_jax.envs"))]
+        assert bad == [], module
+    for module in (m for m in graph if m.startswith("camrl_jax.loop")):
+        assert not any(d.startswith("camrl_jax.camrl") for d in graph[module]), module
 
 
 IMPORT_EACH_ALONE = """
@@ -124,3 +127,12 @@ def test_every_module_imports_alone() -> None:
         timeout=300,
     )
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+
+
+MAX_MODULE_LINES = 400
+
+
+def test_no_module_is_over_400_lines() -> None:
+    """A module that grows past this holds more than one thing: split it by responsibility."""
+    sizes = {module_name(p): len(p.read_text().splitlines()) for p in PACKAGE.rglob("*.py")}
+    assert {m: n for m, n in sizes.items() if n > MAX_MODULE_LINES} == {}

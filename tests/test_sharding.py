@@ -152,12 +152,12 @@ def test_overlap_acts_with_the_parameters_before_the_latest_update(overlap):
     trainer.prefill()
     view = trainer.agent.acting_view
     before = jax.device_get(view(trainer.state))
-    first = trainer.train_chunk()
+    first = trainer.learner.train_chunk(trainer.loop)
     after_first = jax.device_get(view(trainer.state))
-    _assert_same(trainer._acting, before if overlap else after_first)
+    _assert_same(trainer.learner.policies.acting, before if overlap else after_first)
     assert (first is None) == overlap
-    second = trainer.train_chunk()
-    _assert_same(trainer._acting, after_first if overlap else view(trainer.state))
+    second = trainer.learner.train_chunk(trainer.loop)
+    _assert_same(trainer.learner.policies.acting, after_first if overlap else view(trainer.state))
     assert second["critic_loss"].shape == (3,)
-    last = trainer.fetch_updates()  # the second update's metrics, if still pending
-    assert (last is not None) == overlap and trainer.fetch_updates() is None
+    last = trainer.learner.fetch_updates()  # the second update's metrics, if still pending
+    assert (last is not None) == overlap and trainer.learner.fetch_updates() is None

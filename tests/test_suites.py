@@ -25,7 +25,7 @@ def no_evaluation(monkeypatch):
     """Skip the evaluation episodes of a run (its records then hold zeros): these suites'
     episodes run for thousands of steps; `evaluate` itself is tested on every adapter."""
     skip = lambda env, policy, episodes: (np.zeros(env.num_tasks), np.zeros(env.num_tasks))
-    monkeypatch.setattr("camrl_jax.train.evaluate", skip)
+    monkeypatch.setattr("camrl_jax.loop.host.evaluate", skip)
 
 
 def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path, no_evaluation):

@@ -97,7 +97,7 @@ def test_finished_run_directory_is_resumed_not_overwritten(tmp_path):
 def test_truncated_steps_are_stored_as_non_terminal_with_the_final_obs():
     env = FakeTaskEnv(horizon=3)
     trainer = Trainer(tiny_train_config(), env=env)
-    batch = trainer.collect(4, random=True)
+    batch = trainer.loop.collect(4, random=True)
     assert batch.obs.shape == (3, 4, 5) and batch.terminal.shape == (3, 4)
     np.testing.assert_array_equal(batch.terminal, 0.0)
     # step 3 truncated: its next_obs is the final state, the following obs is the reset state

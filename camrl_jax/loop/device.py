@@ -1,0 +1,302 @@
+"""The on-device env loop of pure-JAX suites (Brax): acting, env steps, insertion and updates in
+one jitted call per epoch (DESIGN.md, performance design).
+
+The host loop (`camrl_jax.loop.host`) runs each env step as its own Python iteration. Here a
+parallel epoch is a `lax.scan` over its `steps_per_epoch / update_every` chunks, each a
+`lax.scan` over `update_every` env steps of all tasks, then one insertion and the `G` vmapped
+updates; a curriculum position's `K` steps of one task are the same with the single-task step
+and update. Evaluation runs on device too; mutual evaluation steps one task from the host.
+
+The random streams are the host loop's: action keys `fold_in(act_key, act_calls)` (split over
+the tasks in parallel mode), update keys `fold_in(update_key, update_calls)`, and the env's own
+auto-reset keys. So from the same state the on-device epoch computes what the host-driven
+epoch computes (tested), up to XLA's fusion of floating-point operations.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from camrl_jax import replay as rb
+from camrl_jax.evaluate import check_finite
+from camrl_jax.loop.context import RunContext
+from camrl_jax.loop.host import HostEnvLoop
+from camrl_jax.loop.learner import ReplayLearner
+from camrl_jax.sharding import shard_tasks
+
+
+class DeviceEnvLoop:
+    """Steps `ctx.env.device_env` (a pure `DeviceEnv`, `camrl_jax.envs.brax`) inside jitted
+    scans for a `ReplayLearner` (module docstring)."""
+
+    kind = "device"
+
+    def __init__(self, ctx: RunContext, learner: ReplayLearner):
+        self.ctx, self.learner = ctx, learner
+        self.host = HostEnvLoop(ctx, learner)  # mutual evaluation steps one task from the host
+        self.device_env = self.env.device_env
+        # The env state is stacked [T, ...] like the agents: split it over the same task mesh,
+        # so that each device steps the environments of its own tasks.
+        self.env.env_state = shard_tasks(self.env.env_state, ctx.mesh)
+        self.prefill_key = jax.random.fold_in(ctx.act_key, 2**31 - 1)  # past any act_calls
+        self._epoch = jax.jit(self._epoch_impl, donate_argnums=(0, 1, 2))
+        self._prefill_chunk = jax.jit(self._random_chunk, donate_argnums=(0, 1))
+        self._evaluate = jax.jit(self._evaluate_impl, static_argnums=2)
+        self._train_task = None  # built by the first `train_task` (CAMRL)
+
+    env = property(lambda self: self.ctx.env)
+
+    # --- the jitted programs ------------------------------------------------------------------
+    def _collect(self, state, env_state, act_calls):
+        """`n` steps of all tasks: transitions `[T, n, ...]` and per-step outputs `[n, T]`."""
+        ctx, agent = self.ctx, self.learner.agent
+
+        def body(env_state, i):
+            keys = jax.random.split(jax.random.fold_in(ctx.act_key, act_calls + i), ctx.num_tasks)
+            action = agent.act(state, env_state.obs, keys)
+            new_state, out = self.device_env.step(env_state, action)
+            terminal = out.terminated.astype(jnp.float32)
+            transition = rb.Transition(env_state.obs, action, out.reward, out.next_obs, terminal)
+            return new_state, (transition, _step_record(out, action))
+
+        n = ctx.cfg.update_every
+        env_state, (transitions, record) = jax.lax.scan(body, env_state, jnp.arange(n))
+        return env_state, _swap_steps_and_tasks(transitions), record
+
+    def _epoch_impl(self, state, replay, env_state, act_calls, update_calls):
+        cfg, update = self.ctx.cfg, self.learner.make_update
+        n = cfg.update_every
+
+        def chunk(carry, c):
+            state, replay, env_state = carry
+            env_state, transitions, record = self._collect(state, env_state, act_calls + c * n)
+            replay = rb.insert(replay, transitions)
+            key = jax.random.fold_in(self.ctx.update_key, update_calls + c)
+            state, metrics = update(state, replay, key)
+            return (state, replay, env_state), (metrics, record)
+
+        carry, (metrics, record) = jax.lax.scan(
+            chunk, (state, replay, env_state), jnp.arange(cfg.steps_per_epoch // n)
+        )
+        return *carry, metrics, record
+
+    def _random_chunk(self, replay, env_state, key):
+        """`n` uniform-random-action steps of all tasks, inserted (prefill)."""
+        env = self.env
+
+        def body(env_state, k):
+            action = jax.random.uniform(k, (env.num_tasks, env.act_dim), minval=-1.0, maxval=1.0)
+            new_state, out = self.device_env.step(env_state, action)
+            terminal = out.terminated.astype(jnp.float32)
+            transition = rb.Transition(env_state.obs, action, out.reward, out.next_obs, terminal)
+            return new_state, (transition, _step_record(out, action))
+
+        keys = jax.random.split(key, self.ctx.cfg.update_every)
+        env_state, (transitions, record) = jax.lax.scan(body, env_state, keys)
+        return rb.insert(replay, _swap_steps_and_tasks(transitions)), env_state, record
+
+    # --- parallel mode ------------------------------------------------------------------------
+    def prefill(self) -> None:
+        """`cfg.prefill` uniform-random-action steps per task, on device, in chunks of
+        `update_every` (rounded up to whole chunks)."""
+        ctx, learner = self.ctx, self.learner
+        for c in range(-(-ctx.cfg.prefill // ctx.cfg.update_every)):
+            key = jax.random.fold_in(self.prefill_key, c)
+            learner.replay, self.env.env_state, record = self._prefill_chunk(
+                learner.replay, self.env.env_state, key
+            )
+            self._record_steps(record)
+        ctx.obs = np.array(self.env.env_state.obs)
+
+    def parallel_epoch(self) -> dict:
+        """One parallel-mode epoch as one jitted call; see the module docstring."""
+        ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
+        ctx.stats.clear()
+        learner.state, learner.replay, self.env.env_state, metrics, record = self._epoch(
+            learner.state, learner.replay, self.env.env_state, ctx.act_calls, ctx.update_calls
+        )
+        ctx.act_calls += cfg.steps_per_epoch
+        ctx.update_calls += cfg.steps_per_epoch // cfg.update_every
+        self._record_steps(jax.device_get(record))
+        metrics = jax.device_get(metrics)  # [chunks, T]
+        ctx.check_finite(metrics)
+        ctx.advance_progress(cfg.steps_per_epoch * self.env.num_tasks)
+        ctx.obs = np.array(self.env.env_state.obs)
+        train_return, train_success = ctx.stats.means()
+        return {
+            "mode": "parallel",
+            "train_return": train_return,
+            "train_success": train_success,
+            **{k: np.mean(v, axis=0) for k, v in metrics.items()},
+        }
+
+    def _record_steps(self, record) -> None:
+        """Feed per-step outputs `[..., n, T]` to the episode statistics, checking finiteness
+        in the host loop's order (action, then reward and observation, step by step)."""
+        ctx = self.ctx
+        record = {k: np.asarray(v).reshape(-1, *np.shape(v)[-1:]) for k, v in record.items()}
+        for i in range(record["reward"].shape[0]):
+            ctx.check_finite({"action": record["action"][i]})
+            ctx.check_finite({"reward": record["reward"][i], "observation": record["obs"][i]})
+            ctx.stats.add(record["reward"][i], record["success"][i], record["done"][i])
+            ctx.env_steps += 1
+
+    # --- one task alone (a curriculum position) -----------------------------------------------
+    def _make_train_task(self, task):
+        cfg, ctx, sac = self.ctx.cfg, self.ctx, task.sac
+        n, chunks = cfg.update_every, cfg.steps_per_epoch // cfg.update_every
+        step_one, task_update = self.device_env.step_one, task.update
+
+        def train_task(state, replay, env_state, t, omega_inputs, act_calls, update_calls):
+            def chunk(carry, c):
+                state, replay, env_state = carry
+                one = jax.tree.map(lambda x: x[t], env_state)
+                actor = jax.tree.map(lambda x: x[t], state.actor_params)
+
+                def body(one, i):
+                    key = jax.random.fold_in(ctx.act_key, act_calls + c * n + i)
+                    action = sac.act(actor, one.obs, key, state.action_mask[t])
+                    new, out = step_one(one, t, action)
+                    terminal = out.terminated.astype(jnp.float32)
+                    transition = rb.Transition(one.obs, action, out.reward, out.next_obs, terminal)
+                    return new, (transition, _step_record(out, action))
+
+                one, (transitions, record) = jax.lax.scan(body, one, jnp.arange(n))
+                env_state = jax.tree.map(lambda xs, x: xs.at[t].set(x), env_state, one)
+                replay = rb.insert_task(replay, t, transitions)
+                key = jax.random.fold_in(ctx.update_key, update_calls + c)
+                state, metrics = task_update(state, replay, t, key, omega_inputs)
+                return (state, replay, env_state), (metrics, record)
+
+            carry, (metrics, record) = jax.lax.scan(
+                chunk, (state, replay, env_state), jnp.arange(chunks)
+            )
+            return *carry, metrics, record
+
+        return jax.jit(train_task, donate_argnums=(0, 1, 2))
+
+    def train_task(self, t: int, task, omega_inputs) -> dict:
+        """`K` env steps of task `t` only and its regularised updates (`task`: CAMRL's
+        `TaskTraining`), in one jitted call."""
+        ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
+        if self._train_task is None:
+            self._train_task = self._make_train_task(task)
+        learner.state, learner.replay, self.env.env_state, metrics, record = self._train_task(
+            learner.state,
+            learner.replay,
+            self.env.env_state,
+            np.int32(t),
+            omega_inputs,
+            ctx.act_calls,
+            ctx.update_calls,
+        )
+        ctx.act_calls += cfg.steps_per_epoch
+        ctx.update_calls += cfg.steps_per_epoch // cfg.update_every
+        metrics = jax.device_get(metrics)  # [chunks]
+        ctx.check_finite({k: np.asarray(v).reshape(-1) for k, v in metrics.items()}, task=t)
+        record = jax.device_get(record)  # [chunks, n] scalars of task t
+        fields = ("reward", "success", "done", "obs", "action")
+        for reward, success, done, obs, action in zip(
+            *(np.asarray(record[k]).reshape(-1) for k in fields)
+        ):
+            ctx.check_finite({"action": action, "reward": reward, "observation": obs}, task=t)
+            ctx.stats.add_task(t, float(reward), float(success), bool(done))
+        ctx.obs[t] = np.asarray(self.env.env_state.obs[t])
+        ctx.advance_progress(cfg.steps_per_epoch)
+        return {k: float(np.mean(v)) for k, v in metrics.items()}
+
+    # --- evaluations --------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def keep_training(self):
+        """`HostEnvLoop.keep_training`; the restored env state goes back onto the mesh."""
+        with self.host.keep_training() as touched:
+            yield touched
+        self.env.env_state = shard_tasks(self.env.env_state, self.ctx.mesh)
+
+    def policy_on_task(self, policy: int, task: int, act_deterministic) -> tuple[float, int]:
+        """`HostEnvLoop.policy_on_task` (one task stepped from the host)."""
+        return self.host.policy_on_task(policy, task, act_deterministic)
+
+    def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
+        """`episodes` deterministic-policy episodes of every task, on device, from their own
+        reset: the one the host loop's evaluation makes (the env's next reset key, which is not
+        consumed). The training episodes' env state and the reset key stay as they were. A NaN
+        or inf action, reward or observation in the steps the host loop would take (or a
+        non-finite mean return) raises `NonFiniteError` naming the task, as `evaluate` does."""
+        start = shard_tasks(self.env.peek_reset(), self.ctx.mesh)
+        mean_return, success, bad = jax.device_get(
+            self._evaluate(self.learner.state, start, episodes)
+        )
+        flags = {name: np.where(b, np.nan, 0.0) for name, b in bad.items()}
+        check_finite(
+            {**flags, "return": mean_return},
+            self.ctx.task_names,
+            f"evaluation (on device; {episodes} episodes counted)",
+        )
+        return mean_return, success
+
+    def _evaluate_impl(self, state, env_state, episodes: int):
+        """Scan `episodes * max_episode_steps` steps (enough for `episodes` episodes of every
+        task) and average the first `episodes` finished ones: `(return [T], success [T], bad)`,
+        `bad` `{"action", "reward", "observation": [T] bool}`: that quantity was NaN or inf at
+        a step the host loop takes (while some task has fewer than `episodes` episodes)."""
+        num_tasks = self.env.num_tasks
+        act = self.learner.agent.act_deterministic
+
+        def body(carry, _):
+            env_state, running, succeeded, done_count, total, total_success, bad = carry
+            action = act(state, env_state.obs)
+            env_state, out = self.device_env.step(env_state, action)
+            active = (done_count < episodes).any()
+            bad = {
+                "action": bad["action"] | (active & ~_finite_rows(action)),
+                "reward": bad["reward"] | (active & ~jnp.isfinite(out.reward)),
+                "observation": bad["observation"] | (active & ~_finite_rows(out.next_obs)),
+            }
+            running = running + out.reward
+            succeeded = succeeded | (out.success > 0)
+            done = out.terminated | out.truncated
+            counted = done & (done_count < episodes)
+            total = total + jnp.where(counted, running, 0.0)
+            total_success = total_success + jnp.where(counted, succeeded, 0.0)
+            done_count = done_count + done
+            running, succeeded = jnp.where(done, 0.0, running), succeeded & ~done
+            carry = (env_state, running, succeeded, done_count, total, total_success, bad)
+            return carry, None
+
+        zeros = jnp.zeros(num_tasks)
+        bad = {k: zeros > 0 for k in ("action", "reward", "observation")}
+        init = (env_state, zeros, zeros > 0, jnp.zeros(num_tasks, jnp.int32), zeros, zeros, bad)
+        carry, _ = jax.lax.scan(body, init, None, length=episodes * self.env.max_episode_steps)
+        return carry[4] / episodes, carry[5] / episodes, carry[6]
+
+    # --- checkpoints --------------------------------------------------------------------------
+    def load_env_state(self, env_state) -> None:
+        """A resume: the saved env state, put back onto the task mesh."""
+        self.host.load_env_state(env_state)
+        self.env.env_state = shard_tasks(self.env.env_state, self.ctx.mesh)
+
+
+def _swap_steps_and_tasks(tree):
+    """Scan outputs `[n, T, ...]` -> buffer layout `[T, n, ...]`."""
+    return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tree)
+
+
+def _finite_rows(x):
+    """`[T]`: whether every entry of row `t` of `x` `[T, ...]` is finite."""
+    return jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1)
+
+
+def _step_record(out, action) -> dict:
+    """What the host needs of one step of all tasks: `[T]` each."""
+    return {
+        "reward": out.reward,
+        "success": out.success,
+        "done": out.terminated | out.truncated,
+        "obs": jnp.sum(out.next_obs, axis=-1),
+        "action": jnp.mean(action, axis=-1),
+    }

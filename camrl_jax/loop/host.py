@@ -1,0 +1,222 @@
+"""The host-stepped env loop: every env step is a Python iteration (act, step, copy to the host).
+
+`HostEnvLoop` steps the run's `TaskEnv` (Meta-World, MiniGrid, Atari, or a pure-JAX suite with
+`on_device` off) for a learner of `camrl_jax.loop.learner`: the random prefill, parallel-mode
+epochs (every task steps together, SPEC section 2), the `K` steps of one task alone that a
+curriculum position trains (`train_task`), the evaluation of every task (section 12) and one
+task's episodes under another task's policy (mutual evaluation, section 7). Evaluations leave
+the training episodes where they were (`keep_training`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import jax
+import numpy as np
+
+from camrl_jax import replay as rb
+from camrl_jax.errors import NonFiniteError
+from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, check_finite, evaluate, too_many_crashes
+from camrl_jax.loop.context import RunContext
+
+
+class HostEnvLoop:
+    """Steps `ctx.env` from Python for `learner` (module docstring)."""
+
+    kind = "host"
+
+    def __init__(self, ctx: RunContext, learner):
+        self.ctx, self.learner = ctx, learner
+
+    env = property(lambda self: self.ctx.env)
+
+    # --- stepping all tasks -------------------------------------------------------------------
+    def random_actions(self) -> np.ndarray:
+        """Uniform random actions of this process's tasks: drawn for all T tasks, so that every
+        process's generator and the actions equal a one-process run's."""
+        ctx = self.ctx
+        if ctx.processes == 1:
+            return self.env.random_actions(ctx.np_rng)
+        return self.env.actions_from_uniform(
+            ctx.np_rng.uniform(size=(ctx.num_tasks, self.env.uniform_width))[ctx.local]
+        )
+
+    def collect_steps(self, num_steps: int, act=None, env_action=None) -> list[tuple]:
+        """Step this process's tasks `num_steps` times with `act(obs) -> actions` (None:
+        uniform random actions), the envs getting `env_action(actions)` (default the actions
+        themselves); return each step's `(obs, action, reward, next_obs, terminated, done)`."""
+        ctx, env, steps = self.ctx, self.env, []
+        for _ in range(num_steps):
+            if act is None:
+                action = self.random_actions()
+            else:
+                action = act(ctx.obs)
+                ctx.check_local({"action": action.reshape(env.num_tasks, -1).mean(axis=-1)})
+            result = env.step(action if env_action is None else env_action(action))
+            ctx.check_local({"reward": result.reward, "observation": result.next_obs.sum(-1)})
+            done = result.terminated | result.truncated
+            steps.append((ctx.obs, action, result.reward, result.next_obs, result.terminated, done))
+            ctx.stats.add(result.reward, result.success, done)
+            ctx.obs = result.obs
+            ctx.env_steps += 1
+        ctx.agree_finite()
+        return steps
+
+    def collect(self, num_steps: int, random: bool = False) -> rb.Transition:
+        """`num_steps` exploration (or uniform random) steps of this process's tasks: the
+        transitions as host arrays `[T_local, n, ...]`."""
+        act = None if random else self.learner.explore
+        steps = self.collect_steps(num_steps, act)
+        return self.learner.transition([step[:5] for step in steps], axis=1)
+
+    def prefill(self) -> None:
+        """Fill the buffer with `cfg.prefill` random-action steps per task (SPEC section 2)."""
+        remaining = self.ctx.cfg.prefill
+        while remaining > 0:
+            n = min(self.ctx.cfg.update_every, remaining)
+            self.learner.insert(self.collect(n, random=True))
+            remaining -= n
+
+    def parallel_epoch(self) -> dict:
+        """One parallel-mode epoch: `steps_per_epoch` env steps and matching updates per task."""
+        ctx, learner = self.ctx, self.learner
+        ctx.stats.clear()
+        learner.start_epoch()
+        num_chunks = ctx.cfg.steps_per_epoch // ctx.cfg.update_every
+        chunks = [learner.train_chunk(self) for _ in range(num_chunks)]
+        chunks = [c for c in (*chunks, learner.fetch_updates()) if c is not None]
+        metrics = {k: np.mean([c[k] for c in chunks], axis=0) for k in chunks[0]}
+        train_return, train_success = self.episode_means()
+        return {
+            "mode": "parallel",
+            "train_return": train_return,
+            "train_success": train_success,
+            **metrics,
+        }
+
+    def episode_means(self) -> tuple[np.ndarray, np.ndarray]:
+        """`EpisodeStats.means` of all T tasks (gathered from every process)."""
+        return tuple(self.ctx.gather(m) for m in self.ctx.stats.means())
+
+    # --- one task alone (a curriculum position) -----------------------------------------------
+    def train_task(self, t: int, task, omega_inputs) -> dict:
+        """`K` env steps of task `t` only, in chunks of `update_every`, each followed by G
+        regularised updates of that task alone (`task`: CAMRL's `TaskTraining`)."""
+        ctx, chunks = self.ctx, []
+        for _ in range(ctx.cfg.steps_per_epoch // ctx.cfg.update_every):
+            batch = self.collect_task(t, ctx.cfg.update_every, task.act)
+            self.learner.replay = task.insert(self.learner.replay, t, batch)
+            key = jax.random.fold_in(ctx.update_key, ctx.update_calls)
+            self.learner.state, metrics = task.step(
+                self.learner.state, self.learner.replay, t, key, omega_inputs
+            )
+            ctx.update_calls += 1
+            metrics = jax.device_get(metrics)
+            ctx.check_finite(metrics, task=t)
+            chunks.append(metrics)
+            ctx.advance_progress(ctx.cfg.update_every)
+        return {k: float(np.mean([m[k] for m in chunks])) for k in chunks[0]}
+
+    def collect_task(self, t: int, num_steps: int, act) -> rb.Transition:
+        """Step task `t`'s environment alone `num_steps` times with `act(state, t, obs, step)`:
+        host arrays `[n, ...]`."""
+        ctx, steps = self.ctx, []
+        for _ in range(num_steps):
+            obs = ctx.obs[t].copy()  # ctx.obs[t] is overwritten in place below
+            action = np.asarray(act(self.learner.state, t, obs, ctx.act_calls))
+            ctx.act_calls += 1
+            result = self.env.step_task(t, action)
+            ctx.check_finite({"reward": result.reward, "action": action.sum()}, task=t)
+            steps.append((obs, action, result.reward, result.next_obs, result.terminated))
+            done = bool(result.terminated) or bool(result.truncated)
+            ctx.stats.add_task(t, float(result.reward), float(result.success), done)
+            ctx.obs[t] = result.obs
+        return self.learner.transition(steps, axis=0)
+
+    # --- evaluations --------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def keep_training(self):
+        """Inside: evaluation episodes (`TaskEnv.evaluation`). After: the training episodes go
+        on where they were (the environments' state saved before is restored); a suite that
+        cannot save its state (Atari) restarts the episodes of the tasks the block adds to the
+        yielded set."""
+        training = self.env.get_state()
+        touched: set[int] = set()
+        with self.env.evaluation():
+            yield touched
+        if training is not None:
+            self.env.set_state(training)
+        else:
+            for task in sorted(touched):
+                self.ctx.obs[task] = self.env.reset_task(task)
+                self.ctx.stats.discard_task(task)
+
+    def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
+        """`episodes` deterministic-policy episodes of every task, all tasks stepping together
+        (SPEC section 12): `(mean return [T], success rate [T])`. The training episodes are not
+        touched: the environments' state is saved before and restored after, so they continue
+        where they were (a suite that cannot save its state, Atari, restarts them). The replay
+        buffer never sees an evaluation step. A NaN or inf in it raises `NonFiniteError` (on
+        every process together, as in training)."""
+        ctx = self.ctx
+        policy = self.learner.policies.deterministic(self.learner.state)
+        training = self.env.get_state()
+        with self.env.evaluation():
+            try:
+                result = evaluate(self.env, policy, episodes)
+            except NonFiniteError as e:
+                if ctx.processes == 1:
+                    raise
+                ctx.defer(e)  # raised by `agree_finite` below
+                result = (np.full(self.env.num_tasks, np.nan),) * 2
+        if training is not None:
+            self.env.set_state(training)
+        else:
+            ctx.restart_episodes()
+        ctx.agree_finite()
+        return tuple(ctx.gather(r) for r in result)
+
+    def policy_on_task(self, policy: int, task: int, act_deterministic) -> tuple[float, int]:
+        """Mean return of task `policy`'s deterministic policy (`act_deterministic(state,
+        policy, task, obs)`) on task `task`, episodes capped at `mutual_horizon` steps, acting
+        among `task`'s valid actions; and the steps taken. Leaves `task` mid-episode (run it in
+        `keep_training`).
+
+        As in `camrl_jax.evaluate.evaluate`: a NaN or inf action, reward or observation (or
+        return) raises `NonFiniteError` naming both tasks, so `p_ij` is never silently NaN
+        ("not measured"); an episode cut short by a crashed env worker is discarded and run
+        again (RuntimeError after more than `MAX_DISCARDED_EPISODES` of them)."""
+        ctx, env = self.ctx, self.env
+        c, returns, steps, discarded = ctx.cfg.camrl, [], 0, 0
+        names = (ctx.task_names[task],)
+        during = f"mutual evaluation (task '{ctx.task_names[policy]}''s policy on it)"
+        while len(returns) < c.mutual_episodes:
+            obs, total, crashed = env.reset_task(task), 0.0, False
+            restarts = env.worker_restart_counts()[task]  # a restart in the reset is fine
+            for _ in range(c.mutual_horizon):
+                action = np.asarray(act_deterministic(self.learner.state, policy, task, obs))
+                check_finite({"action": action}, names, during)
+                result = env.step_task(task, action)
+                values = {"reward": result.reward, "observation": result.next_obs}
+                check_finite(values, names, during)
+                total, obs, steps = total + float(result.reward), result.obs, steps + 1
+                crashed = env.worker_restart_counts()[task] > restarts
+                if crashed or bool(result.terminated) or bool(result.truncated):
+                    break
+            if crashed:
+                discarded += 1
+                if discarded > MAX_DISCARDED_EPISODES:
+                    raise too_many_crashes(names[0], "mutual evaluation")
+                continue
+            returns.append(total)
+        check_finite({"return": np.mean(returns)}, names, during)
+        return float(np.mean(returns)), steps
+
+    # --- checkpoints --------------------------------------------------------------------------
+    def load_env_state(self, env_state) -> None:
+        """A resume: the environments' saved state (None: restart every episode)."""
+        if env_state is None:
+            self.ctx.restart_episodes()
+        else:
+            self.env.set_state(env_state)
