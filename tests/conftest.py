@@ -9,6 +9,8 @@ inside `jax.disable_jit(False)`, so the pure functions are also checked compiled
 
 from __future__ import annotations
 
+import contextlib
+
 import jax
 import numpy as np
 import pytest
@@ -30,7 +32,7 @@ def pytest_generate_tests(metafunc):
 # The costliest files first (measured with --durations), so that the two pytest-xdist workers
 # end together; the rest in file order.
 HEAVIEST_FIRST = (
-    "test_device_train", "test_envs_brax", "test_resume", "test_camrl_trainer", "test_sharding",
+    "test_loop_device", "test_envs_brax", "test_resume", "test_camrl_schedule", "test_sharding",
     "test_algorithms", "test_suites", "test_train", "test_shared_sac", "test_distral",
 )  # fmt: skip
 
@@ -79,7 +81,18 @@ def tiny_train_config(**changes) -> TrainConfig:
 
 class FakeTaskEnv(TaskEnv):
     """T deterministic linear systems with a time limit; `nan_after` injects a NaN reward into
-    task 1 after that many steps; `tasks` keeps a block of the T tasks (a process's share)."""
+    task 1 after that many steps; `tasks` keeps a block of the T tasks (a process's share).
+    `evaluating` says whether the steps are an evaluation's (inside `evaluation()`)."""
+
+    evaluating = False
+
+    @contextlib.contextmanager
+    def evaluation(self):
+        self.evaluating = True
+        try:
+            yield
+        finally:
+            self.evaluating = False
 
     def __init__(
         self, num_tasks=3, obs_dim=5, act_dim=2, horizon=6, seed=0, nan_after=None, tasks=None
@@ -143,3 +156,13 @@ class FakeTaskEnv(TaskEnv):
 @pytest.fixture
 def fake_env():
     return FakeTaskEnv()
+
+
+def assert_bitwise_equal(a, b) -> None:
+    """Two pytrees of host arrays: the same structure, dtypes, shapes and bits (NaN too)."""
+    leaves_a = jax.tree_util.tree_leaves_with_path(a)
+    leaves_b = jax.tree.leaves(b)
+    assert len(leaves_a) == len(leaves_b)
+    for (path, x), y in zip(leaves_a, leaves_b):
+        assert x.dtype == y.dtype and x.shape == y.shape, jax.tree_util.keystr(path)
+        assert np.array_equal(x, y, equal_nan=True), jax.tree_util.keystr(path)

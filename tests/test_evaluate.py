@@ -6,7 +6,6 @@ crashed env worker is discarded, not averaged in."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import re
 import sys
@@ -317,15 +316,7 @@ class EvalNaNEnv(FakeTaskEnv):
 
     def __init__(self, in_step=False, in_step_task=False, **kw):
         super().__init__(**kw)
-        self.in_step, self.in_step_task, self.evaluating = in_step, in_step_task, False
-
-    @contextlib.contextmanager
-    def evaluation(self):
-        self.evaluating = True
-        try:
-            yield
-        finally:
-            self.evaluating = False
+        self.in_step, self.in_step_task = in_step, in_step_task
 
     def step(self, actions):
         result = super().step(actions)
@@ -446,7 +437,7 @@ def test_the_cli_exits_1_on_a_non_finite_evaluation(tmp_path, monkeypatch, capsy
 
 def test_a_nan_reward_in_the_on_device_evaluation_stops_the_run():
     """The on-device evaluation (a pure-JAX env, tests/fake_device_env.py; jitted, as in
-    tests/test_device_train.py, whose compilations it shares) checks the same quantities:
+    tests/test_loop_device.py, whose compilations it shares) checks the same quantities:
     task 1's rewards made NaN inside the evaluation's scan only."""
     import jax.numpy as jnp
     from fake_device_env import fake_device_task_env

@@ -26,7 +26,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import TINY_SAC, FakeTaskEnv, tiny_train_config
+from conftest import TINY_SAC, FakeTaskEnv, assert_bitwise_equal, tiny_train_config
 
 from camrl_jax.camrl.indicator import choose_mode
 from camrl_jax.checkpoint import (
@@ -85,15 +85,6 @@ def saved_arrays(run_dir: Path, like) -> dict:
     with Checkpointer(run_dir) as checkpointer:
         arrays, _ = checkpointer.restore(None, like)
     return jax.tree.map(np.asarray, arrays)
-
-
-def assert_bitwise_equal(a, b) -> None:
-    leaves_a = jax.tree_util.tree_leaves_with_path(a)
-    leaves_b = jax.tree.leaves(b)
-    assert len(leaves_a) == len(leaves_b)
-    for (path, x), y in zip(leaves_a, leaves_b):
-        assert x.dtype == y.dtype and x.shape == y.shape, jax.tree_util.keystr(path)
-        assert np.array_equal(x, y, equal_nan=True), jax.tree_util.keystr(path)
 
 
 def fake_env(env_class=FakeTaskEnv):

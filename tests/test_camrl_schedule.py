@@ -1,8 +1,8 @@
-"""CAMRL end to end on a fake suite: modes, curriculum epochs, B, mutual evaluation, records."""
+"""CAMRL's schedule (`camrl_jax.camrl.schedule`, Algorithm 1) end to end on a fake suite: modes,
+curriculum epochs, B, mutual evaluation, records."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 
 import numpy as np
@@ -29,15 +29,6 @@ class StepCounter(FakeTaskEnv):
     def __init__(self, **kw):
         super().__init__(**kw)
         self.task_steps, self.full_steps = np.zeros(self.num_tasks, int), 0
-        self.evaluating = False
-
-    @contextlib.contextmanager
-    def evaluation(self):
-        self.evaluating = True
-        try:
-            yield
-        finally:
-            self.evaluating = False
 
     def step(self, actions):
         if not self.evaluating:

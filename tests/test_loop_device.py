@@ -1,4 +1,5 @@
-"""The on-device loop against the host-driven one: same state in, same parameters out.
+"""The on-device env loop (`camrl_jax.loop.device`) against the host-stepped one: same state in,
+same parameters out.
 
 The equality tests run on `fake_device_env` (a tiny pure-JAX `DeviceEnv` behind `BraxTaskEnv`,
 3-step episodes and task 0 terminating, so auto-resets happen inside an epoch): the on-device
@@ -17,7 +18,7 @@ import json
 import jax
 import numpy as np
 import pytest
-from conftest import tiny_train_config
+from conftest import assert_bitwise_equal, tiny_train_config
 from fake_device_env import fake_device_task_env
 from jax.sharding import NamedSharding, PartitionSpec
 
@@ -201,12 +202,3 @@ def test_on_device_camrl_run_switches_mode_and_resumes_exactly(tmp_path, capsys)
     # 4 prefill chunks, 2 epochs, 6 positions and 4 evaluations: one compilation each
     for name in ("_random_chunk", "_epoch_impl", "train_task", "_evaluate_impl"):
         assert compiles[f"jit({name})"] == 1, name
-
-
-def assert_bitwise_equal(a, b) -> None:
-    leaves_a = jax.tree_util.tree_leaves_with_path(a)
-    leaves_b = jax.tree.leaves(b)
-    assert len(leaves_a) == len(leaves_b)
-    for (path, x), y in zip(leaves_a, leaves_b):
-        assert x.dtype == y.dtype and x.shape == y.shape, jax.tree_util.keystr(path)
-        assert np.array_equal(x, y, equal_nan=True), jax.tree_util.keystr(path)
