@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from camrl_jax.envs import StepResult, TaskEnv, make_env, snapshot
+from camrl_jax.envs import StepResult, TaskEnv, make_env, snapshot, snapshot_mujoco
 from camrl_jax.envs.metaworld import MetaWorldTaskEnv
 from camrl_jax.envs.minigrid import MiniGridTaskEnv
 
@@ -104,7 +104,7 @@ def test_metaworld_sync_resume_is_exact() -> None:
 
 
 def _assert_same_simulation(env_a: gym.Env, env_b: gym.Env) -> None:
-    """Every MjModel array equal (so `snapshot.MODEL_FIELDS` covers what Meta-World moved),
+    """Every MjModel array equal (so `snapshot_mujoco.MODEL_FIELDS` covers what Meta-World moved),
     the MjData's integration state and derived fields equal, live views kept live."""
     model_a, model_b = env_a.model, env_b.model
     assert model_a is not model_b
@@ -118,7 +118,7 @@ def _assert_same_simulation(env_a: gym.Env, env_b: gym.Env) -> None:
         states.append(np.empty(mujoco.mj_stateSize(model, integration)))
         mujoco.mj_getState(model, data, states[-1], integration)
     assert states[0].tobytes() == states[1].tobytes()
-    for name in ("xpos", "xquat", "site_xpos", "xipos", "sensordata", *snapshot.DATA_FIELDS):
+    for name in ("xpos", "xquat", "site_xpos", "xipos", "sensordata", *snapshot_mujoco.DATA_FIELDS):
         assert getattr(env_a.data, name).tobytes() == getattr(env_b.data, name).tobytes(), name
     # Meta-World's init_left_pad is a live view of data.xpos (get_body_com): it must stay one
     for env in (env_a, env_b):

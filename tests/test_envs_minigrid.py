@@ -9,13 +9,8 @@ import numpy as np
 import pytest
 
 from camrl_jax.envs import StepResult, UnknownTaskSetError, make_env
-from camrl_jax.envs.minigrid import (
-    CURRICULA,
-    OBS_DIM,
-    MiniGridTaskEnv,
-    encode_observation,
-    make_minigrid_env,
-)
+from camrl_jax.envs.minigrid import MiniGridTaskEnv, make_minigrid_env
+from camrl_jax.envs.minigrid_tasks import CURRICULA, OBS_DIM, encode_observation
 from camrl_jax.envs.registry import MINIGRID9_TASKS
 
 T, ACT_DIM = 9, 7

@@ -172,7 +172,7 @@ def test_env_raising_in_step_is_restarted(strategy: str, shared_memory: bool) ->
     crashed = env.step_task(2, ACTIONS[2])  # the 2nd step of task 2
     np.testing.assert_array_equal(crashed.obs, [2, 2, -1])
     ref.step_task(2, ACTIONS[2])
-    old_env = None if env._async else env.vector_env.envs[2]
+    old_env = getattr(env.vector_env, "envs", [None] * 3)[2]  # sync mode: the env itself
 
     res, want = env.step(ACTIONS), ref.step(ACTIONS)  # task 2's 3rd step raises
     np.testing.assert_array_equal(res.truncated, [False, False, True])

@@ -6,12 +6,11 @@ one `MasteringRateTeacher` per task (see `CURRICULA`); evaluation (`TaskEnv.eval
 runs the hardest variant. MiniGrid steps ~10^4 times a second in-process, so all environments
 live in this process whatever the vector strategy ('async' runs in-process here too).
 
-Observations, ``[151]`` float32 in [0, 1]: MiniGrid's egocentric ``obs['image']`` (7x7x3:
-object, colour, state indices) flattened row-major and divided per channel by the largest index
-of `minigrid.core.constants` (``OBJECT_TO_IDX``, ``COLOR_TO_IDX``, ``STATE_TO_IDX``), then a
-one-hot of ``obs['direction']`` (4). The mission string is ignored: in Fetch the target's colour
-and type are only in the mission, so Fetch is partially unobservable here (a policy can at best
-pick the right object by chance); in the other families the mission is constant.
+Observations, ``[151]`` float32 in [0, 1]: MiniGrid's egocentric image and direction
+(`camrl_jax.envs.minigrid_tasks.encode_observation`, beside `CURRICULA`). The mission string is
+ignored: in Fetch the target's colour and type are only in the mission, so Fetch is partially
+unobservable here (a policy can at best pick the right object by chance); in the other
+families the mission is constant.
 
 Actions: integer indices, ``act_dim = 7`` (MiniGrid's full action set); Dynamic-Obstacles has
 only 3 (left, right, forward), so `action_mask` marks the first ``action_space.n`` entries of
@@ -24,88 +23,32 @@ the right object), else 0.0; lava, a collision (reward -1) or the wrong object t
 from __future__ import annotations
 
 import contextlib
-import copy
 import json
 from collections.abc import Iterator
-from typing import Any
 
 import gymnasium as gym
 import minigrid  # noqa: F401  (registers the MiniGrid-* ids)
 import numpy as np
-from minigrid.core.constants import COLOR_TO_IDX, OBJECT_TO_IDX, STATE_TO_IDX
 
-from camrl_jax.envs import snapshot
 from camrl_jax.envs.base import StepResult, TaskEnv, check_vector_strategy
+from camrl_jax.envs.minigrid_state import (
+    STATE_FORMAT,
+    check_state,
+    restore_envs,
+    restore_teachers,
+    snapshot_envs,
+)
+from camrl_jax.envs.minigrid_tasks import (
+    CURRICULA,
+    CURRICULA_CHOICES,
+    NUM_ACTIONS,
+    OBS_DIM,
+    TEACHER_MAX_RETURN,
+    encode_observation,
+    teacher_min_return,
+)
 from camrl_jax.envs.mrcl import MasteringRateTeacher
 from camrl_jax.envs.registry import canonical_name, get_task_set
-
-CURRICULA_CHOICES: tuple[str, ...] = ("mrcl", "none")
-
-VIEW, NUM_DIRECTIONS, NUM_ACTIONS = 7, 4, 7
-OBS_DIM = VIEW * VIEW * 3 + NUM_DIRECTIONS  # 151
-STATE_FORMAT = "camrl_jax.minigrid/1"  # the "format" entry of `MiniGridTaskEnv.get_state`
-_STATE_KEYS = (
-    "task_names",
-    "curriculum",
-    "seed",
-    "variants",
-    "rng",
-    "seeded",
-    "variant",
-    "return",
-    "ready",
-    "eval_episode",
-    "teachers",
-    "envs",
-)
-
-
-def _chain(prefix: str, names: str) -> tuple[str, ...]:
-    return tuple(f"MiniGrid-{prefix}{n}-v0" for n in names.split())
-
-
-# Each task's variants, easy -> hard; the last one is the task itself. All ids exist in
-# minigrid 3.2.0 (checked by the tests), so none had to be substituted.
-CURRICULA: dict[str, tuple[str, ...]] = {
-    "MiniGrid-DistShift2-v0": _chain("DistShift", "1 2"),
-    "MiniGrid-DoorKey-16x16-v0": _chain("DoorKey-", "5x5 6x6 8x8 16x16"),
-    "MiniGrid-Dynamic-Obstacles-16x16-v0": _chain("Dynamic-Obstacles-", "5x5 6x6 8x8 16x16"),
-    "MiniGrid-Empty-16x16-v0": _chain("Empty-", "5x5 6x6 8x8 16x16"),
-    "MiniGrid-Fetch-8x8-N3-v0": _chain("Fetch-", "5x5-N2 6x6-N2 8x8-N3"),
-    "MiniGrid-KeyCorridorS6R3-v0": _chain("KeyCorridor", "S3R1 S3R2 S3R3 S4R3 S5R3 S6R3"),
-    "MiniGrid-LavaCrossingS9N3-v0": _chain("LavaCrossing", "S9N1 S9N2 S9N3"),
-    "MiniGrid-LavaGapS7-v0": _chain("LavaGap", "S5 S6 S7"),
-    "MiniGrid-MemoryS17Random-v0": _chain("Memory", "S7 S9 S11 S13 S13Random S17Random"),
-}
-
-# Initial min/max returns of the teachers: MiniGrid pays 1 - 0.9 * steps / max_steps on success,
-# so returns lie in [0, 1] (Dynamic-Obstacles: -1 on a collision, so [-1, 1]). A mean return of
-# 0.5 starts as "mastered", as in the authors' MiniGrid curricula ("min": 0, "max": 0.5); the
-# teacher raises the max to the best mean return it sees.
-TEACHER_MAX_RETURN = 0.5
-
-
-def _teacher_min_return(task: str) -> float:
-    return -1.0 if task.startswith("MiniGrid-Dynamic-Obstacles") else 0.0
-
-
-# Per-feature scale of the flattened image: 1 / largest index of (object, colour, state).
-_IMAGE_SCALE = np.tile(
-    1.0
-    / np.array(
-        [max(OBJECT_TO_IDX.values()), max(COLOR_TO_IDX.values()), max(STATE_TO_IDX.values())],
-        np.float32,
-    ),
-    VIEW * VIEW,
-).astype(np.float32)
-
-
-def encode_observation(obs: dict[str, Any]) -> np.ndarray:
-    """MiniGrid's dict observation -> ``[151]`` float32: scaled image (147), one-hot direction."""
-    out = np.zeros(OBS_DIM, np.float32)
-    np.multiply(obs["image"].reshape(-1), _IMAGE_SCALE, out=out[: OBS_DIM - NUM_DIRECTIONS])
-    out[OBS_DIM - NUM_DIRECTIONS + int(obs["direction"])] = 1.0
-    return out
 
 
 def make_minigrid_env(
@@ -190,7 +133,7 @@ class MiniGridTaskEnv(TaskEnv):
         self._mask = np.arange(self.act_dim)[None, :] < self.num_actions[:, None]
         self.max_episode_steps = max(env.unwrapped.max_steps for envs in self._envs for env in envs)
         self.teachers: tuple[MasteringRateTeacher | None, ...] = tuple(
-            MasteringRateTeacher(len(chain), _teacher_min_return(task), TEACHER_MAX_RETURN)
+            MasteringRateTeacher(len(chain), teacher_min_return(task), TEACHER_MAX_RETURN)
             if curriculum == "mrcl"
             else None
             for task, chain in zip(self.task_names, self.variants)
@@ -324,10 +267,7 @@ class MiniGridTaskEnv(TaskEnv):
             raise RuntimeError("get_state() inside evaluation(): save the state outside it")
         return {
             "format": STATE_FORMAT,
-            "task_names": list(self.task_names),
-            "curriculum": self.curriculum,
-            "seed": self.seed,
-            "variants": [list(chain) for chain in self.variants],
+            **self._identity(),
             "rng": json.dumps(self._rng.bit_generator.state),
             "seeded": [[bool(x) for x in row] for row in self._seeded],
             "variant": self._variant.tolist(),
@@ -335,9 +275,7 @@ class MiniGridTaskEnv(TaskEnv):
             "ready": self._ready.tolist(),
             "eval_episode": self._eval_episode.tolist(),
             "teachers": [None if tch is None else tch.state_dict() for tch in self.teachers],
-            "envs": [
-                [snapshot.encode(snapshot.snapshot(env)) for env in envs] for envs in self._envs
-            ],
+            "envs": snapshot_envs(self._envs),
         }
 
     def set_state(self, state: dict) -> None:
@@ -346,61 +284,25 @@ class MiniGridTaskEnv(TaskEnv):
         self._check_open()
         if self._evaluating:
             raise RuntimeError("set_state() inside evaluation()")
-        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
-            got = state.get("format") if isinstance(state, dict) else type(state).__name__
-            raise ValueError(f"env state format {got!r}, expected {STATE_FORMAT!r}")
-        missing = [k for k in _STATE_KEYS if k not in state]
-        if missing:
-            raise ValueError(f"env state lacks {missing}")
-        mine = {
-            "task_names": list(self.task_names),
-            "curriculum": self.curriculum,
-            "seed": self.seed,
-            "variants": [list(chain) for chain in self.variants],
-        }
-        for key, value in mine.items():
-            if state[key] != value:
-                raise ValueError(f"env state has {key} {state[key]!r}, this env {value!r}")
         shape = [len(chain) for chain in self.variants]
-        for key in ("seeded", "envs"):
-            if [len(row) for row in state[key]] != shape:
-                raise ValueError(f"env state's {key} is not [T][V] for variants {shape}")
-        for key in ("variant", "return", "ready", "eval_episode", "teachers"):
-            if len(state[key]) != self.num_tasks:
-                raise ValueError(f"env state's {key} needs {self.num_tasks} entries")
-        variant = np.array(state["variant"], np.int64)
-        if not ((variant >= 0) & (variant < shape)).all():
-            raise ValueError(f"env state's variant {variant.tolist()} is out of range {shape}")
-        rng = np.random.Generator(np.random.PCG64())
-        try:
-            rng.bit_generator.state = json.loads(state["rng"])
-        except (TypeError, ValueError, KeyError) as e:
-            raise ValueError(f"env state's rng does not fit a PCG64 generator: {e}") from e
-        teachers = []
-        for t, (tch, saved) in enumerate(zip(self.teachers, state["teachers"])):
-            if (tch is None) != (saved is None):
-                raise ValueError(f"env state's teacher of task {t} does not fit the curriculum")
-            if tch is not None:
-                tch = copy.deepcopy(tch)  # same hyper-parameters; the live one stays as it is
-                try:
-                    tch.load_state_dict(saved)
-                except ValueError as e:
-                    raise ValueError(f"env state's teacher of task {t}: {e}") from e
-            teachers.append(tch)
-        envs = []
-        for t, (live, blobs) in enumerate(zip(self._envs, state["envs"])):
-            envs.append([])
-            for v, (env, text) in enumerate(zip(live, blobs)):
-                try:
-                    envs[-1].append(snapshot.restore(snapshot.decode(text), env))
-                except snapshot.SnapshotMismatch as e:
-                    raise ValueError(f"env state of task {t} variant {v}: {e}") from e
-        self._envs, self.teachers, self._rng = envs, tuple(teachers), rng
+        variant, rng = check_state(state, self._identity(), shape, self.num_tasks)
+        teachers = restore_teachers(self.teachers, state["teachers"])
+        self._envs = restore_envs(self._envs, state["envs"])
+        self.teachers, self._rng = teachers, rng
         self._seeded = [[bool(x) for x in row] for row in state["seeded"]]
         self._variant = variant
         self._return = np.array(state["return"], np.float64)
         self._ready = np.array(state["ready"], bool)
         self._eval_episode = np.array(state["eval_episode"], bool)
+
+    def _identity(self) -> dict:
+        """What a state must match: task names, curriculum, seed, variants."""
+        return {
+            "task_names": list(self.task_names),
+            "curriculum": self.curriculum,
+            "seed": self.seed,
+            "variants": [list(chain) for chain in self.variants],
+        }
 
     def close(self) -> None:
         """Close every env; safe to call twice."""

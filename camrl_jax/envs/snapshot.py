@@ -6,22 +6,16 @@ same kind, which it then replaces. Envs and wrappers are pickled by their ``__di
 ``__reduce__`` / ``__getstate__`` of their own: Meta-World's and ``EzPickle``'s rebuild the env
 from its constructor arguments and keep only ``qpos`` / ``qvel``, which is not exact.
 
-MuJoCo objects stay out of the pickle (an MjModel and its MjData are ~21 MB each): they are
-pickled as references to the live env's own (``persistent_id``), found by attribute name on the
-unwrapped env. What changes in them is saved beside: the MjData's integration state
-(``mj_getState(..., mjSTATE_INTEGRATION)``: time, qpos, qvel, act, warm start, controls, applied
-forces, mocap poses, ...) and the model fields Meta-World moves on reset (`MODEL_FIELDS`: goal
-sites, object bodies, weld data); `restore` writes both into the live objects and runs
-``mj_forward`` for the derived quantities, writing back the few (`DATA_FIELDS`) that it only
-reproduces up to the solver's tolerance. Arrays that view MuJoCo memory (Meta-World's
-``init_left_pad`` is a live view of ``data.xpos``) come back as views of the same field of the
-live objects, and numpy views of other arrays in the graph as views of their (shared) base, so
-aliasing survives.
+MuJoCo objects stay out of the pickle: they are pickled as references to the live env's own
+(``persistent_id``), and what changes in them is saved beside (`camrl_jax.envs.snapshot_mujoco`).
+Arrays that view MuJoCo memory (Meta-World's ``init_left_pad`` is a live view of ``data.xpos``)
+come back as views of the same field of the live objects, and numpy views of other arrays in the
+graph as views of their (shared) base, so aliasing survives.
 
 `SnapshotWrapper` is the outermost wrapper of each env that a vector env can snapshot: its
-``get_snapshot`` / ``load_snapshot`` methods run in the env's own process through
-``vector_env.call`` or an AsyncVectorEnv worker's ``_call`` command. `wrap_env_fn` makes the env
-constructors. Blobs are pickles: load only checkpoints you trust.
+methods run in the env's own process through gymnasium's ``vector_env.call`` (one blob per env
+staged with ``vector_env.set_attr``). `wrap_env_fn` makes the env constructors. Blobs are
+pickles: load only checkpoints you trust.
 """
 
 from __future__ import annotations
@@ -30,7 +24,6 @@ import base64
 import copyreg
 import io
 import pickle
-import sys
 import zlib
 from collections.abc import Callable
 from typing import Any
@@ -38,34 +31,18 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from camrl_jax.envs.snapshot_mujoco import (
+    check_simulation,
+    field_ranges,
+    heavy_types,
+    model_and_data,
+    mujoco_objects,
+    save_simulation,
+    write_simulation,
+)
+
 SNAPSHOT_VERSION = 1
-
-MODEL_FIELDS: tuple[str, ...] = (
-    "body_pos",
-    "body_quat",
-    "site_pos",
-    "site_quat",
-    "geom_pos",
-    "geom_quat",
-    "eq_data",
-)
-"""MjModel fields saved with a snapshot: those Meta-World writes (``model.body(..).pos``,
-``model.site(..).pos``, ``body_pos``, ``eq_data``), and their orientations. The tests check that
-every other model field of a restored env equals the source env's."""
-
-DATA_FIELDS: tuple[str, ...] = (
-    "qacc",
-    "qfrc_constraint",
-    "efc_force",
-    "cacc",
-    "cfrc_int",
-    "cfrc_ext",
-    "qH",
-    "qHDiagInv",
-)
-"""MjData results that ``mj_forward`` recomputes only up to the solver's tolerance from the
-integration state (it starts from, and then overwrites, the warm start): saved and written back
-after it, so that the restored MjData equals the source's in every float field."""
+STAGED = "staged_snapshot"  # the `SnapshotWrapper` attribute that `set_attr` stages a blob in
 
 
 class SnapshotMismatch(ValueError):
@@ -85,59 +62,6 @@ def decode(text: str) -> bytes:
         return base64.b64decode(text.encode("ascii"), validate=True)
     except ValueError as e:
         raise SnapshotMismatch(f"env snapshot is not base64: {e}") from e
-
-
-# ------------------------------------------------------------------------------ MuJoCo objects
-
-
-def _mujoco_objects(env: gym.Env) -> dict[str, Any]:
-    """The unwrapped env's MjModel / MjData / MujocoRenderer attributes, by attribute name."""
-    heavy = _heavy_types()
-    if not heavy:
-        return {}
-    attrs = vars(env.unwrapped)
-    return {k: v for k, v in attrs.items() if isinstance(v, heavy)}
-
-
-def _heavy_types() -> tuple[type, ...]:
-    """The MuJoCo types never pickled; none before MuJoCo is imported (no such objects then)."""
-    mujoco = sys.modules.get("mujoco")
-    rendering = sys.modules.get("gymnasium.envs.mujoco.mujoco_rendering")
-    types = () if mujoco is None else (mujoco.MjModel, mujoco.MjData)
-    return types + (() if rendering is None else (rendering.MujocoRenderer,))
-
-
-def _model_and_data(objects: dict[str, Any]) -> tuple[Any, Any]:
-    """The one MjModel and one MjData among ``objects`` (None, None if there are none)."""
-    mujoco = sys.modules.get("mujoco")
-    if mujoco is None:
-        return None, None
-    models = [v for v in objects.values() if isinstance(v, mujoco.MjModel)]
-    datas = [v for v in objects.values() if isinstance(v, mujoco.MjData)]
-    if not models and not datas:
-        return None, None
-    if len(models) != 1 or len(datas) != 1:
-        raise TypeError(f"need one MjModel and one MjData, got {len(models)} and {len(datas)}")
-    return models[0], datas[0]
-
-
-def _field_ranges(objects: dict[str, Any]) -> list[tuple[int, int, str, str, np.ndarray]]:
-    """(start address, end address, owner, field, array) of every array field of the MjModel
-    and MjData in ``objects``: where a foreign-memory view may point."""
-    import mujoco
-
-    ranges = []
-    for owner, obj in objects.items():
-        if not isinstance(obj, (mujoco.MjModel, mujoco.MjData)):
-            continue
-        for name in dir(obj):
-            if name.startswith("_"):
-                continue
-            value = getattr(obj, name, None)
-            if isinstance(value, np.ndarray) and value.size and value.flags.c_contiguous:
-                start = value.__array_interface__["data"][0]
-                ranges.append((start, start + value.nbytes, owner, name, value))
-    return ranges
 
 
 def _root(array: np.ndarray) -> Any:
@@ -187,7 +111,7 @@ class _Pickler(pickle.Pickler):
         super().__init__(file, protocol=5)
         self._objects = {id(v): k for k, v in objects.items()}
         self._source = objects
-        self._heavy = _heavy_types()
+        self._heavy = heavy_types()
         self._ranges: list | None = None
 
     def persistent_id(self, obj: Any) -> Any:
@@ -205,7 +129,7 @@ class _Pickler(pickle.Pickler):
     def _mujoco_view(self, array: np.ndarray) -> tuple | None:
         """("view", owner, field, ...) of an array inside a MuJoCo field, else None."""
         if self._ranges is None:
-            self._ranges = _field_ranges(self._source)
+            self._ranges = field_ranges(self._source)
         addr = _address(array)
         for start, end, owner, field, _ in self._ranges:
             if start <= addr < end:
@@ -260,7 +184,7 @@ def _describe(env: gym.Env) -> dict:
     return {
         "class": f"{cls.__module__}.{cls.__qualname__}",
         "spec": getattr(spec, "id", None),
-        "objects": sorted(_mujoco_objects(env)),
+        "objects": sorted(mujoco_objects(env)),
     }
 
 
@@ -270,20 +194,8 @@ def snapshot(env: gym.Env) -> bytes:
     Raises TypeError for MuJoCo objects other than the unwrapped env's own model, data and
     renderer (they cannot be referenced on restore).
     """
-    objects = _mujoco_objects(env)
-    sim: dict[str, Any] = {}
-    model, data = _model_and_data(objects)
-    if model is not None:
-        import mujoco
-
-        integration = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.empty(mujoco.mj_stateSize(model, integration), np.float64)
-        mujoco.mj_getState(model, data, state, integration)
-        sim = {
-            "integration": state,
-            "model": {name: np.array(getattr(model, name)) for name in MODEL_FIELDS},
-            "data": {name: np.array(getattr(data, name)) for name in DATA_FIELDS},
-        }
+    objects = mujoco_objects(env)
+    sim = save_simulation(objects)
     buffer = io.BytesIO()
     pickle.dump((SNAPSHOT_VERSION, _describe(env)), buffer, protocol=5)  # checked first
     _Pickler(buffer, objects).dump((env, sim))
@@ -298,7 +210,7 @@ def restore(blob: bytes, live: gym.Env, *, check_only: bool = False) -> gym.Env 
     SnapshotMismatch (a ValueError) before changing anything if the blob does not fit ``live``;
     ``check_only``: only check that, change nothing and return None.
     """
-    objects = _mujoco_objects(live)
+    objects = mujoco_objects(live)
     try:
         raw = zlib.decompress(blob)
     except zlib.error as e:
@@ -319,47 +231,14 @@ def restore(blob: bytes, live: gym.Env, *, check_only: bool = False) -> gym.Env 
         raise
     except Exception as e:
         raise SnapshotMismatch(f"env snapshot does not unpickle: {type(e).__name__}: {e}") from e
-    model, data = _model_and_data(objects)
+    model, data = model_and_data(objects)
     if model is not None:
-        _check_simulation(model, sim)
+        reason = check_simulation(model, sim)
+        if reason is not None:
+            raise SnapshotMismatch(reason)
         if not check_only:
-            _write_simulation(model, data, sim)
+            write_simulation(model, data, sim)
     return None if check_only else env
-
-
-def _check_simulation(model: Any, sim: dict) -> None:
-    """SnapshotMismatch unless the snapshot's model fields and MuJoCo state fit ``model``."""
-    import mujoco
-
-    integration = mujoco.mjtState.mjSTATE_INTEGRATION
-    state = sim.get("integration")
-    size = mujoco.mj_stateSize(model, integration)
-    if not isinstance(state, np.ndarray) or state.shape != (size,):
-        raise SnapshotMismatch(f"env snapshot's MuJoCo state is not the model's {size} numbers")
-    fields = sim.get("model", {})
-    for name in MODEL_FIELDS:
-        live = getattr(model, name)
-        if name not in fields or fields[name].shape != live.shape:
-            raise SnapshotMismatch(f"env snapshot's model.{name} does not fit the live model")
-
-
-def _write_simulation(model: Any, data: Any, sim: dict) -> None:
-    """Write the snapshot's model fields and integration state, ``mj_forward`` (positions,
-    contacts, sensors: bitwise the source's), then the state again (``mj_forward`` moved the
-    warm start) and the saved `DATA_FIELDS` (where their sizes fit, as they do when the
-    contacts are the same)."""
-    import mujoco
-
-    integration = mujoco.mjtState.mjSTATE_INTEGRATION
-    for name in MODEL_FIELDS:
-        getattr(model, name)[...] = sim["model"][name]
-    mujoco.mj_setState(model, data, sim["integration"], integration)
-    mujoco.mj_forward(model, data)
-    mujoco.mj_setState(model, data, sim["integration"], integration)
-    for name, value in sim.get("data", {}).items():
-        live = getattr(data, name)
-        if live.shape == value.shape:
-            live[...] = value
 
 
 # --------------------------------------------------------------------------- vector env plumbing
@@ -369,10 +248,14 @@ class SnapshotWrapper(gym.Wrapper):
     """Outermost wrapper whose methods snapshot / restore the env inside it, in its process.
 
     ``vector_env.call('get_snapshot')`` returns every env's `snapshot` blob (Sync or
-    AsyncVectorEnv alike); ``load_snapshot(blob)`` restores one and returns None, or the reason
-    it does not fit (a str; nothing changed), so that a mismatch never kills an async worker.
-    The restored env replaces the wrapped one, so the vector env's reference stays valid.
+    AsyncVectorEnv alike); ``vector_env.set_attr(STAGED, blobs)`` gives each env its blob and
+    ``vector_env.call('load_staged_snapshot')`` restores them. Loading returns None, or the
+    reason a blob does not fit (a str; nothing changed), so that a mismatch never kills an async
+    worker. The restored env replaces the wrapped one, so the vector env's reference stays valid.
     """
+
+    staged_snapshot: bytes | None = None
+    """The blob `load_staged_snapshot` loads (set through ``vector_env.set_attr(STAGED, ...)``)."""
 
     def get_snapshot(self) -> bytes:
         """`snapshot` of the wrapped env."""
@@ -388,6 +271,15 @@ class SnapshotWrapper(gym.Wrapper):
         if env is not None:
             self.env = env
         return None
+
+    def load_staged_snapshot(self, check_only: bool = False) -> str | None:
+        """`load_snapshot` of the staged blob, which a load (not a check) then drops."""
+        if self.staged_snapshot is None:
+            return "no env snapshot staged"
+        reason = self.load_snapshot(self.staged_snapshot, check_only)
+        if not check_only and reason is None:
+            self.staged_snapshot = None
+        return reason
 
 
 class _SnapshotEnvFn:
