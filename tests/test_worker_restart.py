@@ -1,10 +1,12 @@
 """Tests for restarting crashed envs in `GymVectorTaskEnv` (killed async workers, exceptions
 inside ``env.step`` / ``env.reset``, sync and async): the crashed task's step ends truncated with
 a fresh env, the other tasks' results equal an env that never crashed, every restart is reported
-once, a task that keeps crashing raises, and `close` leaves no live worker process."""
+once, a task that keeps crashing raises, and `close` leaves no live worker process; snapshots
+through the vector env's calls, which restart no worker."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 from functools import partial
@@ -14,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from camrl_jax.envs import snapshot
 from camrl_jax.envs.base import StepResult
 from camrl_jax.envs.gym_vector import GymVectorTaskEnv, make_vector_env, restart_seed
 
@@ -345,3 +348,72 @@ def test_a_blocks_restart_seed_uses_the_whole_sets_task_index() -> None:
     np.testing.assert_array_equal(res.obs[2], [0, 2, _seed_obs(2, 1, first_task_index=5)])
     assert _seed_obs(2, 1, first_task_index=5) != _seed_obs(2, 1)
     env.close()
+
+
+class _Unpicklable(_StepCounter):
+    """A `_StepCounter` that `snapshot.snapshot` cannot pickle (it holds a lambda)."""
+
+    def __init__(self, *args: Any):
+        super().__init__(*args)
+        self.hook = lambda: None
+
+
+def _make_snapshotting(strategy: str, env_cls: dict[int, type] | None = None) -> _CounterTaskEnv:
+    """`_make`'s envs (task ``t`` of class ``env_cls[t]``) in `snapshot.SnapshotWrapper`s."""
+    env_cls = env_cls or {}
+
+    def make(t: int) -> gym.Env:
+        return gym.wrappers.TimeLimit(env_cls.get(t, _StepCounter)(t, None, None), HORIZON)
+
+    fns = [snapshot.wrap_env_fn(partial(make, t)) for t in range(3)]
+    vec = make_vector_env(fns, strategy)
+    return _CounterTaskEnv(vec, ("c0", "c1", "c2"), max_episode_steps=HORIZON, seed=SEED)
+
+
+@pytest.mark.parametrize("strategy", ["sync", "async"])
+def test_state_round_trips_through_the_vector_envs_calls(strategy: str) -> None:
+    """`get_state` / `set_state` through `VectorEnv.call` / `set_attr`: the restored envs step
+    as the saved ones did, and a load drops the blob staged for it."""
+    env = _make_snapshotting(strategy)
+    env.reset()
+    env.step(ACTIONS)
+    env.step_task(1, ACTIONS[1])
+    state = json.loads(json.dumps(env.get_state()))
+    want = [env.step(ACTIONS) for _ in range(4)]  # task 1's episode ends on the 3rd
+    env.set_state(state)
+    for res, ref in zip([env.step(ACTIONS) for _ in range(4)], want):
+        for t in range(3):
+            _assert_task_equal(res, ref, t)
+    assert env.vector_env.get_attr(snapshot.STAGED) == (None, None, None)
+    env.close()
+
+
+def test_get_state_of_a_dead_worker_raises_and_restarts_nothing() -> None:
+    env = _make_snapshotting("async")
+    env.reset()
+    killed = env.vector_env.processes[1]
+    os.kill(killed.pid, signal.SIGKILL)
+    killed.join(5.0)
+    with pytest.raises(
+        RuntimeError,
+        match=r"task 1 \(c1\) failed on 'get_snapshot': its process was killed by SIGKILL",
+    ):
+        env.get_state()
+    assert env.pop_worker_restarts() == []
+    np.testing.assert_array_equal(env.step_task(0, ACTIONS[0]).obs, [1, 0, -1])  # still served
+    with pytest.raises(RuntimeError, match=r"task 1 \(c1\) failed earlier"):
+        env.step(ACTIONS)
+    _assert_closed(env, [killed])
+
+
+def test_get_state_of_a_worker_raising_in_the_call_raises() -> None:
+    """A worker whose env raises inside ``vector_env.call`` (gymnasium then retires it): a
+    RuntimeError names its task; the other workers keep their pipes in step."""
+    env = _make_snapshotting("async", {2: _Unpicklable})
+    env.reset()
+    with pytest.raises(RuntimeError, match=r"worker of task 2 \(c2\) failed on 'get_snapshot': "):
+        env.get_state()
+    assert env.vector_env.parent_pipes[2] is None
+    for steps in (1, 2):
+        np.testing.assert_array_equal(env.step_task(1, ACTIONS[1]).obs, [steps, 1, -1])
+    _assert_closed(env, [])
