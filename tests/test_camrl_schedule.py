@@ -53,7 +53,7 @@ def deterministic_return(trainer, env, policy, target):
     mask = trainer.state.action_mask[target]
     obs, total = env.reset_task(target), 0.0
     for step in range(env.max_episode_steps):
-        action = np.asarray(trainer.sac.act_deterministic(params, obs, mask))
+        action = np.asarray(trainer.schedule.sac.act_deterministic(params, obs, mask))
         result = env.step_task(target, action)
         total, obs = total + float(result.reward), result.obs
         assert bool(result.truncated) == (step == env.max_episode_steps - 1)

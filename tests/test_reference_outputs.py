@@ -157,7 +157,10 @@ def load() -> dict:
 def test_a_run_reproduces_its_recorded_outputs(case: str) -> None:
     reference = load()
     assert case in reference["cases"], f"no recorded outputs for {case}"
-    got = run_case(case)
+    import jax
+
+    with jax.disable_jit(True):  # as recorded, also when pytest runs without JAX_DISABLE_JIT
+        got = run_case(case)
     compare(got, reference["cases"][case], exact=reference["machine"] == machine())
 
 
