@@ -15,7 +15,7 @@ import pytest
 from conftest import FakeTaskEnv, tiny_train_config
 
 from camrl_jax.checkpoint import Checkpointer
-from camrl_jax.config import MAX_REPLAY_PER_TASK, replay_capacity_for
+from camrl_jax.config import MAX_REPLAY_PER_TASK, CAMRLConfig, replay_capacity_for
 from camrl_jax.train import NonFiniteError, Trainer, train
 
 
@@ -166,3 +166,20 @@ def test_checkpoint_cadence():
     assert [e for e in range(12) if checkpoint_due(e, 5, 0.0)] == [0, 4, 9]
     assert not checkpoint_due(3, 0, CKPT_SECONDS - 1e-3) and checkpoint_due(3, 0, CKPT_SECONDS)
     assert CKPT_SECONDS == 600.0  # about every 10 minutes (README)
+
+
+def test_a_part_that_fails_to_build_closes_the_environments():
+    """`Trainer` owns the environments: a part's constructor error (here CAMRL's schedule: the
+    mt10 prior has no rank for the fake tasks) closes them before it propagates."""
+
+    class Closing(FakeTaskEnv):
+        closed = False
+
+        def close(self):
+            self.closed = True
+
+    env = Closing()
+    cfg = tiny_train_config(algo="camrl", camrl=CAMRLConfig(prior="mt10"))
+    with pytest.raises(ValueError, match="prior 'mt10' has no rank for task"):
+        Trainer(cfg, env)
+    assert env.closed
