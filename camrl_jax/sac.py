@@ -40,6 +40,7 @@ from camrl_jax import replay as rb
 from camrl_jax.agent import POLICY_FIELDS, Agent, actor_sq_norms, keep_fields
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import make_networks, masked_log_softmax, sample_tanh_gaussian
+from camrl_jax.optim import gradient_step, opt_step, sampled_update, scan_updates
 from camrl_jax.sharding import shard_tasks
 
 Params = Any
@@ -218,16 +219,14 @@ def make_sac(
             params, critic_params, state.log_alpha, obs, key, state.action_mask
         )
         if regulariser is None:
-            updates, opt_state = optimiser.update(g_policy, state.actor_opt_state)
-            extra = {"regulariser": jnp.zeros(())}
-            return optax.apply_updates(params, updates), opt_state, p_loss, log_prob, extra
+            params, opt_state = opt_step(optimiser, params, state.actor_opt_state, g_policy)
+            return params, opt_state, p_loss, log_prob, {"regulariser": jnp.zeros(())}
         scale = regulariser.loss_scale(reg_inputs)
         penalty, g_penalty = jax.value_and_grad(regulariser.penalty)(params, reg_inputs)
         g_adam = jax.tree.map(lambda g: (1.0 + scale) * g, g_policy)
         if not regulariser.decoupled:
             g_adam = jax.tree.map(jnp.add, g_adam, g_penalty)
-        updates, opt_state = optimiser.update(g_adam, state.actor_opt_state)
-        params = optax.apply_updates(params, updates)
+        params, opt_state = opt_step(optimiser, params, state.actor_opt_state, g_adam)
         if regulariser.decoupled:
             params = jax.tree.map(lambda w, g: w - cfg.lr * g, params, g_penalty)
         g_omega = jax.tree.map(lambda gl, gp: scale * gl + gp, g_policy, g_penalty)
@@ -247,21 +246,19 @@ def make_sac(
     def update(state: SACState, batch: rb.Transition, key: jax.Array, reg_inputs=None):
         """One SAC gradient step of one task: `batch` leaves `[B, ...]`."""
         k_critic, k_actor = jax.random.split(key)
-        (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state, batch, k_critic
-        )
-        c_updates, critic_opt_state = optimiser.update(c_grads, state.critic_opt_state)
-        critic_params = optax.apply_updates(state.critic_params, c_updates)
+        critic_params, critic_opt_state, (c_loss, q_mean) = gradient_step(
+            optimiser, critic_loss, state.critic_params, state.critic_opt_state,
+            state, batch, k_critic, has_aux=True,
+        )  # fmt: skip
 
         actor_params, actor_opt_state, p_loss, log_prob, extra = actor_step(
             state, critic_params, batch.obs, k_actor, reg_inputs
         )
 
-        t_loss, t_grad = jax.value_and_grad(alpha_loss)(
-            state.log_alpha, log_prob, state.action_mask
-        )
-        t_update, alpha_opt_state = optimiser.update(t_grad, state.alpha_opt_state)
-        log_alpha = optax.apply_updates(state.log_alpha, t_update)
+        log_alpha, alpha_opt_state, t_loss = gradient_step(
+            optimiser, alpha_loss, state.log_alpha, state.alpha_opt_state,
+            log_prob, state.action_mask,
+        )  # fmt: skip
 
         target = optax.incremental_update(critic_params, state.target_critic_params, cfg.tau)
         new_state = state.replace(
@@ -337,19 +334,16 @@ def make_multitask_update(sac: SAC, batch_size: int, num_updates: int) -> Callab
     a NaN or inf in any step shows in them.
     """
 
-    def task_step(state, data, size, key):
-        k_sample, k_update = jax.random.split(key)
-        batch = rb.sample_one(data, size, k_sample, batch_size)
-        return sac.update(state, batch, k_update)
+    task_step = jax.vmap(
+        sampled_update(lambda k, data, size: rb.sample_one(data, size, k, batch_size), sac.update)
+    )
 
     def step(state: SACState, replay: rb.ReplayState, key: jax.Array):
         num_tasks = replay.size.shape[0]
-        keys = jax.random.split(key, (num_updates, num_tasks))
-        vmapped = jax.vmap(task_step)
-        state, metrics = jax.lax.scan(
-            lambda s, k: vmapped(s, replay.data, replay.size, k), state, keys
-        )
-        return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        return scan_updates(
+            lambda s, k: task_step(s, k, replay.data, replay.size),
+            state, key, num_updates, key_shape=(num_tasks,),
+        )  # fmt: skip
 
     return step
 

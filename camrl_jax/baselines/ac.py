@@ -34,6 +34,7 @@ from flax import struct
 
 from camrl_jax.config import ACConfig, SACConfig
 from camrl_jax.nets import LOG_SQRT_2PI, MLP, encode, make_networks, masked_log_softmax
+from camrl_jax.optim import gradient_step
 from camrl_jax.sac import stack_task_states
 from camrl_jax.sharding import shard_tasks
 
@@ -227,12 +228,13 @@ def make_ac(
     def update_task(state: ACState, rollout: Rollout, key: jax.Array | None = None):
         """One gradient step of one task on its rollout (leaves `[n, ...]`)."""
         del key  # the loss is exact given the rollout
-        params = (state.actor_params, state.critic_params)
-        grads, metrics = jax.grad(
-            lambda p: loss(p[0], p[1], state.action_mask, rollout), has_aux=True
-        )(params)
-        updates, opt_state = optimiser.update(grads, state.opt_state, params)
-        actor_params, critic_params = optax.apply_updates(params, updates)
+        (actor_params, critic_params), opt_state, (_, metrics) = gradient_step(
+            optimiser,
+            lambda p: loss(p[0], p[1], state.action_mask, rollout),
+            (state.actor_params, state.critic_params),
+            state.opt_state,
+            has_aux=True,
+        )
         new_state = state.replace(
             actor_params=actor_params,
             critic_params=critic_params,

@@ -43,6 +43,7 @@ from camrl_jax.nets import (
     sample_tanh_gaussian,
     tanh_gaussian_log_prob,
 )
+from camrl_jax.optim import gradient_step, sampled_update, scan_updates
 from camrl_jax.sac import make_optimiser, stack_task_states
 from camrl_jax.sharding import replicate, shard_tasks
 
@@ -245,17 +246,14 @@ def make_distral_functions(
     def task_update(state: DistralTaskState, pi0_params, batch: rb.Transition, key):
         """Steps 1-3 of one task: `batch` leaves `[B, ...]`."""
         k_critic, k_actor = jax.random.split(key)
-        (c_loss, q), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-            state.critic_params, state, pi0_params, batch, k_critic
-        )
-        c_updates, critic_opt_state = optimiser.update(c_grads, state.critic_opt_state)
-        critic_params = optax.apply_updates(state.critic_params, c_updates)
-
-        (a_loss, (terms, target)), a_grads = jax.value_and_grad(actor_loss, has_aux=True)(
-            state.actor_params, critic_params, pi0_params, batch.obs, k_actor, state.action_mask
-        )
-        a_updates, actor_opt_state = optimiser.update(a_grads, state.actor_opt_state)
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
+        critic_params, critic_opt_state, (c_loss, q) = gradient_step(
+            optimiser, critic_loss, state.critic_params, state.critic_opt_state,
+            state, pi0_params, batch, k_critic, has_aux=True,
+        )  # fmt: skip
+        actor_params, actor_opt_state, (a_loss, (terms, target)) = gradient_step(
+            optimiser, actor_loss, state.actor_params, state.actor_opt_state,
+            critic_params, pi0_params, batch.obs, k_actor, state.action_mask, has_aux=True,
+        )  # fmt: skip
 
         new_state = state.replace(
             actor_params=actor_params,
@@ -292,11 +290,11 @@ def make_distral_functions(
         tasks, metrics, target = jax.vmap(task_update, in_axes=(0, None, 0, 0))(
             state.tasks, pi0.params, batch, keys
         )
-        (_, per_task), grads = jax.value_and_grad(distillation_losses, has_aux=True)(
-            pi0.params, batch.obs, target, state.tasks.action_mask
-        )
-        updates, opt_state = optimiser.update(grads, pi0.opt_state)
-        distilled = DistilledState(optax.apply_updates(pi0.params, updates), opt_state)
+        params, opt_state, (_, per_task) = gradient_step(
+            optimiser, distillation_losses, pi0.params, pi0.opt_state,
+            batch.obs, target, state.tasks.action_mask, has_aux=True,
+        )  # fmt: skip
+        distilled = DistilledState(params, opt_state)
         return DistralState(tasks, distilled), {**metrics, "distill_loss": per_task}
 
     def act_one(actor_params, obs, key, mask):
@@ -338,16 +336,11 @@ def make_distral_update(distral: Distral, batch_size: int, num_updates: int) -> 
     in one `lax.scan`, each sampling `batch_size` transitions per task (`rb.sample`); metrics
     are means over the steps, so a NaN or inf in any step shows in them."""
 
-    def one_step(state: DistralState, replay: rb.ReplayState, key: jax.Array):
-        num_tasks = replay.size.shape[0]
-        k_sample, k_update = jax.random.split(key)
-        batch = rb.sample(replay, jax.random.split(k_sample, num_tasks), batch_size)
-        return distral.update(state, batch, jax.random.split(k_update, num_tasks))
-
     def step(state: DistralState, replay: rb.ReplayState, key: jax.Array):
-        keys = jax.random.split(key, num_updates)
-        state, metrics = jax.lax.scan(lambda s, k: one_step(s, replay, k), state, keys)
-        return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        num_tasks = replay.size.shape[0]
+        sample = lambda k: rb.sample(replay, jax.random.split(k, num_tasks), batch_size)
+        update = lambda s, batch, k: distral.update(s, batch, jax.random.split(k, num_tasks))
+        return scan_updates(sampled_update(sample, update), state, key, num_updates)
 
     return step
 

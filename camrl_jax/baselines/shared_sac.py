@@ -45,6 +45,7 @@ from camrl_jax.agent import POLICY_FIELDS, Agent, keep_fields
 from camrl_jax.baselines.networks import SharedNetworks
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import masked_log_softmax, sample_tanh_gaussian
+from camrl_jax.optim import opt_step, sampled_update, scan_updates
 from camrl_jax.sac import make_optimiser
 from camrl_jax.sharding import replicate
 
@@ -256,10 +257,9 @@ def make_shared_sac_functions(
             state.action_mask,
             critic_keys,
         )
-        c_updates, critic_opt_state = net_optimiser.update(
-            c_grads, state.critic_opt_state, state.critic_params
+        critic_params, critic_opt_state = opt_step(
+            net_optimiser, state.critic_params, state.critic_opt_state, c_grads
         )
-        critic_params = optax.apply_updates(state.critic_params, c_updates)
 
         (a_losses, log_prob), a_grads = gradients(
             task_actor_loss,
@@ -272,16 +272,14 @@ def make_shared_sac_functions(
             actor_keys,
             state.action_mask,
         )
-        a_updates, actor_opt_state = net_optimiser.update(
-            a_grads, state.actor_opt_state, state.actor_params
+        actor_params, actor_opt_state = opt_step(
+            net_optimiser, state.actor_params, state.actor_opt_state, a_grads
         )
-        actor_params = optax.apply_updates(state.actor_params, a_updates)
 
         t_losses, t_grads = jax.vmap(jax.value_and_grad(task_alpha_loss))(
             state.log_alpha, log_prob, state.action_mask
         )
-        t_updates, alpha_opt_state = adam.update(t_grads, state.alpha_opt_state)
-        log_alpha = optax.apply_updates(state.log_alpha, t_updates)
+        log_alpha, alpha_opt_state = opt_step(adam, state.log_alpha, state.alpha_opt_state, t_grads)
 
         target = optax.incremental_update(critic_params, state.target_critic_params, cfg.tau)
         new_state = state.replace(
@@ -335,16 +333,10 @@ def make_shared_update(shared: SharedSAC, batch_size: int, num_updates: int) -> 
     steps in one `lax.scan`, each sampling `batch_size` transitions per task (one key per task,
     `rb.sample`); metrics are means over the G steps."""
 
-    def one_step(state, replay, key):
-        k_sample, k_update = jax.random.split(key)
-        num_tasks = replay.size.shape[0]
-        batch = rb.sample(replay, jax.random.split(k_sample, num_tasks), batch_size)
-        return shared.update(state, batch, k_update)
-
     def step(state: SharedSACState, replay: rb.ReplayState, key: jax.Array):
-        keys = jax.random.split(key, num_updates)
-        state, metrics = jax.lax.scan(lambda s, k: one_step(s, replay, k), state, keys)
-        return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        num_tasks = replay.size.shape[0]
+        sample = lambda k: rb.sample(replay, jax.random.split(k, num_tasks), batch_size)
+        return scan_updates(sampled_update(sample, shared.update), state, key, num_updates)
 
     return step
 

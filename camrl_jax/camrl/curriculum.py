@@ -41,6 +41,7 @@ from camrl_jax.camrl.transfer import (
     similarity,
 )
 from camrl_jax.config import CAMRLConfig
+from camrl_jax.optim import sampled_update, scan_updates
 from camrl_jax.sac import SAC, ActorRegulariser
 
 FIXED_LAMBDAS = (1.0, 0.01, 0.01, 0.01, 0.01, 0.01)  # the Kendall fallback, SPEC section 4
@@ -198,14 +199,12 @@ def make_task_update(sac: SAC, batch_size: int, num_updates: int):
 
     def step(agents, replay: rb.ReplayState, task, key, omega_inputs):
         single = jax.tree.map(lambda x: x[task], agents)
-
-        def body(state, k):
-            k_sample, k_update = jax.random.split(k)
-            batch = rb.sample_task(replay, task, k_sample, batch_size)
-            return sac.update(state, batch, k_update, omega_inputs)
-
-        single, metrics = jax.lax.scan(body, single, jax.random.split(key, num_updates))
+        one_step = sampled_update(
+            lambda k: rb.sample_task(replay, task, k, batch_size),
+            lambda state, batch, k: sac.update(state, batch, k, omega_inputs),
+        )
+        single, metrics = scan_updates(one_step, single, key, num_updates)
         agents = jax.tree.map(lambda xs, x: xs.at[task].set(x), agents, single)
-        return agents, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+        return agents, metrics
 
     return step
