@@ -107,7 +107,8 @@ def make_sac(
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
 ) -> SAC:
-    """Build the pure SAC functions of one task; see the module docstring.
+    """Build the pure SAC functions of one task; see the module docstring. (Over 80 lines: a
+    closure factory whose short nested functions share its arguments and networks.)
 
     `discrete`: discrete SAC over `act_dim` (padded) actions, `batch.action` int32 `[B]`;
     otherwise tanh-Gaussian SAC, `batch.action` `[B, act_dim]`. `image_shape` (H, W, C): the

@@ -134,7 +134,8 @@ def make_ac(
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
 ) -> AC:
-    """Build the pure functions of `ALGO=ac`; see the module docstring.
+    """Build the pure functions of `ALGO=ac`; see the module docstring. (Over 80 lines: a
+    closure factory whose short nested functions share its arguments and networks.)
 
     - `init(key, num_tasks, action_mask [T, A] | None) -> ACState` `[T, ...]`: one common
       initialisation broadcast, or independent ones if `sac_cfg.independent_init`;

@@ -157,7 +157,8 @@ def make_distral_functions(
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
 ) -> Distral:
-    """Build Distral's pure functions; see the module docstring and `Distral`."""
+    """Build Distral's pure functions; see the module docstring and `Distral`. (Over 80 lines: a
+    closure factory whose short nested functions share its arguments and networks.)"""
     nets = make_networks(
         act_dim,
         sac_cfg.hidden,

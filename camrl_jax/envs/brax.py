@@ -129,7 +129,8 @@ def make_device_env(
 
 @functools.cache
 def _build_device_env(key: str, backend: str, episode_length: int) -> DeviceEnv:
-    """`make_device_env` for a canonical task-set key and checked arguments (cached)."""
+    """`make_device_env` for a canonical task-set key and checked arguments (cached). (Over 80
+    lines: a closure factory whose short nested step and reset functions share the Brax env.)"""
     tasks = get_task_set(key).tasks
     if key == "cheetah-vel":
         env = brax_half_cheetah.Halfcheetah(backend=backend)
