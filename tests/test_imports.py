@@ -136,3 +136,15 @@ def test_no_module_is_over_400_lines() -> None:
     """A module that grows past this holds more than one thing: split it by responsibility."""
     sizes = {module_name(p): len(p.read_text().splitlines()) for p in PACKAGE.rglob("*.py")}
     assert {m: n for m, n in sizes.items() if n > MAX_MODULE_LINES} == {}
+
+
+def test_no_function_over_80_lines_without_a_stated_reason() -> None:
+    """A longer function says why in its docstring ("Over 80 lines: ...")."""
+    long = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                too_long = node.end_lineno - node.lineno + 1 > 80
+                if too_long and "Over 80" not in (ast.get_docstring(node) or ""):
+                    long.append(f"{module_name(path)}.{node.name}")
+    assert long == []

@@ -99,8 +99,9 @@ def make_shared_sac_functions(
     gradient_transform: optax.GradientTransformation | None = None,
 ) -> SharedSAC:
     """Build the shared agent's pure functions (module docstring). `networks` must be built for
-    `num_tasks` tasks; `image_shape` set means the observations are flat uint8 frames. (Over
-    80 lines: a closure factory whose short nested functions share its arguments and networks.)"""
+    `num_tasks` tasks; `image_shape` set means the observations are flat uint8 frames.
+    (Over 80 lines: a closure factory whose short nested functions share its arguments and
+    networks.)"""
     actor, critic = networks
     adam = make_optimiser(cfg)  # (the temperature's; the networks' may project first)
     projection = () if gradient_transform is None else (gradient_transform,)
