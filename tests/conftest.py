@@ -10,6 +10,7 @@ inside `jax.disable_jit(False)`, so the pure functions are also checked compiled
 from __future__ import annotations
 
 import contextlib
+import os
 
 import jax
 import numpy as np
@@ -17,6 +18,30 @@ import pytest
 
 from camrl_jax.config import SACConfig, TrainConfig
 from camrl_jax.envs.base import StepResult, TaskEnv
+
+# XLA compiles every op of an op-by-op test on its first use (a single op takes tens of
+# milliseconds), and compiling is most of the suite's time. These flags make XLA's CPU compiler
+# about twice as fast: no LLVM optimisation, and the classic elemental emitters instead of the
+# fusion emitters. The suite compares results with each other and with recorded outputs; it
+# never times anything. XLA rounds some results differently with them (reference outputs are
+# recorded with the flags they ran under). Read when JAX starts its backend, not on import: set
+# when pytest starts, before any test uses JAX; the test subprocesses inherit them.
+FAST_COMPILE_FLAGS = (
+    "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true "
+    "--xla_cpu_use_fusion_emitters=false"
+)
+
+
+def use_fast_compile_flags() -> None:
+    """Add `FAST_COMPILE_FLAGS` to `XLA_FLAGS` (once)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FAST_COMPILE_FLAGS not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {FAST_COMPILE_FLAGS}".strip()
+
+
+def pytest_configure(config):
+    use_fast_compile_flags()
+
 
 TINY_SAC = SACConfig(hidden=(16, 16), batch_size=8)
 JIT_VARIANTS = ("eager", "jit")

@@ -3,16 +3,19 @@ records and the final checkpoint's arrays of sac, camrl, mtsac, distral and ac (
 budget of seconds). A change of the loop that changes any number fails here.
 
 `tests/reference_outputs.json` holds, per case, every record of `metrics.jsonl` (wall-clock
-fields left out) and, per checkpoint array, its sha256 and float64 sum. On the machine kind
-that recorded them (the same CPU model and flags, jax and numpy versions) the check is
-bitwise: records equal, every array's sha256 equal. Elsewhere XLA's CPU code may round
-differently, so numbers and sums are compared to 1e-5 and the hashes are not.
+fields left out), per checkpoint array its sha256 and float64 sum, and the machine that
+recorded them. On that machine kind (the same CPU model and flags, `XLA_FLAGS`, jax and numpy
+versions) the check is bitwise: records equal, every array's sha256 equal. Elsewhere XLA's CPU
+code may round differently, so numbers and sums are compared to 1e-5 and the hashes are not.
 
-The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs three of them).
-The same algorithms on Meta-World mt3 ('mt3-<algo>', about a minute each op by op) and sac and
-camrl on Brax cheetah-vel on device ('cheetah-vel-<algo>', jitted: minutes of compiling) are
-checked outside it: `python tests/test_reference_outputs.py --check mt3-sac ...`; `--record`
-stores cases, only for a change meant to alter the numbers, with the reason in the commit.
+The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs three of them), with
+the suite's fast-compile XLA flags (conftest; recorded again with them after the redesign,
+whose outputs were bitwise those recorded before it). The same algorithms on Meta-World mt3
+('mt3-<algo>', about a minute each op by op) and sac and camrl on Brax cheetah-vel on device
+('cheetah-vel-<algo>', jitted: minutes of compiling) are checked outside it, with XLA's
+default flags: `python tests/test_reference_outputs.py --check mt3-sac ...` (fake and outside
+cases in separate commands); `--record` stores cases, only for a change meant to alter the
+numbers, with the reason in the commit.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from conftest import FakeTaskEnv, tiny_train_config
+from conftest import FakeTaskEnv, tiny_train_config, use_fast_compile_flags
 
 from camrl_jax.config import ACConfig, CAMRLConfig
 
@@ -68,7 +71,8 @@ def case_config(case: str, out: Path):
 
 def machine() -> dict:
     """What decides whether the same program gives the same bits: the CPU model and its
-    instruction-set flags (XLA compiles for the host's vector units), jax and numpy."""
+    instruction-set flags (XLA compiles for the host's vector units), XLA's flags, jax and
+    numpy."""
     import jax
 
     info = {}
@@ -82,6 +86,7 @@ def machine() -> dict:
     return {
         "cpu": info.get("model name", platform.processor()),
         "cpu_flags": hashlib.sha256(flags.encode()).hexdigest()[:16],
+        "xla_flags": " ".join(sorted(os.environ.get("XLA_FLAGS", "").split())),
         "jax": jax.__version__,
         "numpy": np.__version__,
     }
@@ -89,7 +94,7 @@ def machine() -> dict:
 
 def run_case(case: str) -> dict:
     """Train `case` in a temporary directory: `{"records": [...], "arrays": {path: [sha256,
-    sum]}}` of its metrics and final checkpoint."""
+    sum]}, "machine": machine()}` of its metrics and final checkpoint."""
     import orbax.checkpoint as ocp
 
     from camrl_jax.train import train
@@ -105,7 +110,7 @@ def run_case(case: str) -> dict:
         steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
         path = run_dir / "checkpoints" / str(steps[-1]) / "arrays"
         arrays = ocp.StandardCheckpointer().restore(path.absolute())
-    return {"records": records, "arrays": summarise(arrays)}
+    return {"records": records, "arrays": summarise(arrays), "machine": machine()}
 
 
 def summarise(tree) -> dict:
@@ -152,6 +157,13 @@ def load() -> dict:
     return json.loads(REFERENCE.read_text()) if REFERENCE.exists() else {"cases": {}}
 
 
+def check(got: dict, want: dict) -> str:
+    """`compare`, bitwise where `want` was recorded on this machine kind: how it compared."""
+    exact = got["machine"] == want["machine"]
+    compare(got, want, exact)
+    return "bitwise" if exact else "1e-5"
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("case", SUITE_CASES)
 def test_a_run_reproduces_its_recorded_outputs(case: str) -> None:
@@ -161,7 +173,7 @@ def test_a_run_reproduces_its_recorded_outputs(case: str) -> None:
 
     with jax.disable_jit(True):  # as recorded, also when pytest runs without JAX_DISABLE_JIT
         got = run_case(case)
-    compare(got, reference["cases"][case], exact=reference["machine"] == machine())
+    check(got, reference["cases"][case])
 
 
 def main() -> None:
@@ -171,9 +183,12 @@ def main() -> None:
     mode.add_argument("--record", action="store_true", help="run and store the cases")
     mode.add_argument("--check", action="store_true", help="run and compare with the store")
     args = parser.parse_args()
+    fake = {case.startswith("fake-") for case in args.cases}
+    if len(fake) > 1:
+        sys.exit("fake and outside cases run in separate commands: XLA's flags are per process")
+    if fake == {True}:
+        use_fast_compile_flags()  # as in the suite
     reference = load()
-    if args.record and reference.get("machine", machine()) != machine():
-        sys.exit(f"the stored cases come from {reference['machine']}; this is {machine()}")
     for case in args.cases:
         eager = not case.startswith("cheetah-vel")  # Brax jitted (module docstring)
         os.environ["JAX_DISABLE_JIT"] = "1" if eager else "0"
@@ -182,15 +197,11 @@ def main() -> None:
         jax.config.update("jax_disable_jit", eager)
         got = run_case(case)
         if args.record:
-            reference["machine"] = machine()
             reference["cases"][case] = got
             REFERENCE.write_text(json.dumps(reference, indent=1, sort_keys=True) + "\n")
             print(f"{case}: recorded")
         else:
-            compare(got, reference["cases"][case], exact=reference["machine"] == machine())
-            print(
-                f"{case}: reproduced ({'bitwise' if reference['machine'] == machine() else '1e-5'})"
-            )
+            print(f"{case}: reproduced ({check(got, reference['cases'][case])})")
 
 
 if __name__ == "__main__":

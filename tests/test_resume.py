@@ -230,11 +230,10 @@ FLAGS = [
 
 
 def launch(args: list) -> subprocess.Popen:
-    """`experiments/run.py args`, jitted (XLA's backend optimisation off: the runs are compared
-    with each other, never timed, and compiling is most of their time), in a session of its own
-    (a Ctrl-C goes to the whole foreground group)."""
+    """`experiments/run.py args`, jitted (with the suite's fast-compile XLA flags, inherited:
+    the runs are compared with each other, never timed, and compiling is most of their time),
+    in a session of its own (a Ctrl-C goes to the whole foreground group)."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_DISABLE_JIT"}
-    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_backend_optimization_level=0".strip()
     return subprocess.Popen(
         [sys.executable, str(RUN_PY), *map(str, args)],
         cwd=ROOT,

@@ -16,7 +16,7 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
-from conftest import FakeTaskEnv, tiny_train_config
+from conftest import FAST_COMPILE_FLAGS, FakeTaskEnv, tiny_train_config
 from multidevice import ALGOS_ACROSS_PROCESSES
 
 from camrl_jax import distributed
@@ -30,11 +30,11 @@ SCRIPT = ROOT / "tests" / "multidevice.py"
 
 def _env(devices: int | None) -> dict:
     """The environment of a subprocess: jit on, `devices` forced host devices (None: 1), and
-    XLA's backend optimisation off: these runs are compared with each other, never timed, and
-    compiling their update steps is most of their time (about half as long at level 0)."""
+    the suite's fast-compile XLA flags (conftest): compiling the update steps is most of these
+    runs' time, and they are compared with each other, never timed."""
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_DISABLE_JIT", "XLA_FLAGS")}
     env.pop("JAX_NUM_CPU_DEVICES", None)
-    env["XLA_FLAGS"] = "--xla_backend_optimization_level=0"
+    env["XLA_FLAGS"] = FAST_COMPILE_FLAGS
     if devices:
         env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
     return env
