@@ -23,6 +23,7 @@ import numpy as np
 
 from camrl_jax import distributed
 from camrl_jax.algorithms import ALGORITHMS, MULTI_PROCESS_ALGOS, env_sac, make_learner
+from camrl_jax.camrl.prior import load_prior
 from camrl_jax.camrl.schedule import CAMRLSchedule
 from camrl_jax.checkpoint import Checkpointer, abstract, check_compatible
 from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, TrainConfig, validate
@@ -72,6 +73,7 @@ class Trainer:
         self.cfg = cfg
         self.ctx = ctx = RunContext(cfg, env, shared_network=row.shared_network)
         try:
+            check_prior(cfg, ctx.task_names)  # before the networks are built
             learner = make_learner(cfg, ctx.env, ctx.num_tasks)
             if row.learner == "rollout":
                 self.learner = RolloutLearner(ctx, learner)
@@ -270,8 +272,10 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
         raise ConfigError("a multi-process run needs OUT: every process writes the same run")
     cfg = validate(cfg, tuple(TASK_SETS))
     run_dir = check_run_dir(run_dir_for(cfg))
-    if env is None:  # the envs will be built from cfg.tasks: refuse a device count before
+    if env is None:  # the envs will be built from cfg.tasks: refuse a device count or a
+        # prior without their tasks before
         check_devices_divide(cfg.devices, len(get_task_set(cfg.tasks).tasks), cfg.tasks)
+        check_prior(cfg, get_task_set(cfg.tasks).tasks)
     capacity = saved_replay_capacity(cfg, run_dir) if has_checkpoint(run_dir) else None
     if distributed.is_main():
         claim_run_dir(run_dir)
@@ -287,6 +291,12 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
         except RunInterrupted as e:  # (a second signal: raised wherever the run was)
             e.run_dir, e.epoch = run_dir, latest_epoch(run_dir) if e.epoch is None else e.epoch
             raise
+
+
+def check_prior(cfg: TrainConfig, task_names) -> None:
+    """ConfigError unless CAMRL's prior ranking (if any) ranks every one of `task_names`."""
+    if cfg.algo == "camrl" and cfg.camrl.prior:
+        load_prior(cfg.camrl.prior, task_names)
 
 
 def check_multi_process(cfg: TrainConfig) -> None:

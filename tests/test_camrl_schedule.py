@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import jax
 import numpy as np
 import pytest
 from conftest import FakeTaskEnv, task, tiny_train_config
@@ -64,12 +65,16 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
     """Three epochs, seed 0: the warm-up epoch, then the mode drawn from `u < I_mul` (SPEC
     sections 2, 3): seed 0's first two draws give a parallel and then a curriculum epoch. With
     the embedding similarity (the critic cosine: the jitted run below, test_curriculum). Then,
-    on the same trainer, a mutual evaluation mid-episode and one task's transitions."""
+    on the same trainer, a mutual evaluation mid-episode and one task's transitions. The run is
+    jitted, as the trainer runs of test_resume.py are: it checks the records against values
+    derived by hand, not a jitted function against op by op (the `fake-camrl` case of
+    test_reference_outputs.py runs CAMRL op by op; here that took 77 s, jitted 17 s)."""
     cfg = camrl_config(similarity="embedding").replace(out=str(tmp_path / "run"), epochs=3)
     K = cfg.steps_per_epoch
     trainer = Trainer(cfg, env=StepCounter())
     try:
-        run_dir = trainer.run(tmp_path / "run")
+        with jax.disable_jit(False):
+            run_dir = trainer.run(tmp_path / "run")
         # SPEC section 7: a mutual evaluation restores the evaluated tasks' env state,
         # observations and running episode statistics. After the run (8 + 3 * 2 steps) every
         # task is 2 steps into its 6-step episode; the pairs' episodes run to the time limit.
@@ -153,9 +158,14 @@ def test_presets_and_their_errors():
         preset("nope")
 
 
-def test_prior_mt10_needs_its_tasks():
+def test_prior_mt10_needs_its_tasks(tmp_path, monkeypatch):
+    """Refused before the networks are built, and by `train` before the envs are."""
     with pytest.raises(ValueError, match="prior 'mt10' has no rank for task"):
         Trainer(camrl_config(prior="mt10"), env=FakeTaskEnv())
+    cfg = camrl_config(prior="mt10").replace(tasks="cheetah-vel", out=str(tmp_path / "run"))
+    monkeypatch.setattr("camrl_jax.train.RunContext", lambda *a, **k: pytest.fail("envs built"))
+    with pytest.raises(ValueError, match=r"prior 'mt10' has no rank for task.*cheetah-vel-0"):
+        train(cfg)
 
 
 def test_position_step_compiles_once_over_a_real_run():

@@ -332,5 +332,5 @@ def test_ant_dir_reward_termination_and_fresh_reset() -> None:
     assert float(out2.next_obs[0]) > 1.0  # obs[0] is the torso z
     fresh = reset_one(lifted.key, t)
     _assert_trees(state2, fresh, exact=False)  # the same reset, compiled inside step_one
-    np.testing.assert_array_equal(out2.obs, fresh.obs)
+    np.testing.assert_allclose(out2.obs, fresh.obs, rtol=1e-5, atol=1e-5)  # (another program)
     assert not np.array_equal(out2.obs, state0.obs)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import jax
 import numpy as np
 import pytest
 from conftest import tiny_train_config
@@ -29,13 +30,13 @@ def no_evaluation(monkeypatch):
 
 
 def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path, no_evaluation):
-    """Discrete SAC under CAMRL's curriculum mode on three of the MiniGrid tasks with MRCL
-    (every op dispatches alone here: nine would take minutes): the epoch trains each task
-    alone, masked actions never reach Dynamic-Obstacles (its adapter raises on one), and the
-    teacher's state is logged. The smallest run with a curriculum epoch: no warm-up, one epoch
-    after a prefill of one batch (the warm-up's parallel epochs are tested on the fake suite).
-    Evaluation is skipped: the hardest variants run up to 2560 steps, far too slow with jit
-    disabled (the adapter tests cover evaluation)."""
+    """Discrete SAC under CAMRL's curriculum mode on three of the MiniGrid tasks with MRCL: the
+    epoch trains each task alone, masked actions never reach Dynamic-Obstacles (its adapter
+    raises on one), and the teacher's state is logged. The smallest run with a curriculum
+    epoch: no warm-up, one epoch after a prefill of one batch (the warm-up's parallel epochs
+    are tested on the fake suite). Jitted, as the trainer runs of test_resume.py are (op by op
+    it took 36 s, most of it compiling each op). Evaluation is skipped: the hardest variants
+    run up to 2560 steps (the adapter tests cover evaluation)."""
     tasks = tuple(MINIGRID9_TASKS[i] for i in (1, 2, 3))  # DoorKey, Dynamic-Obstacles, Empty
     env = MiniGridTaskEnv(tasks, seed=0, curriculum="mrcl")
     camrl = CAMRLConfig(
@@ -51,7 +52,8 @@ def test_minigrid_camrl_curriculum_run_with_the_teacher(tmp_path, no_evaluation)
         prefill=8,
         out=str(tmp_path / "mg"),
     )
-    run = records(train(cfg, env=env))
+    with jax.disable_jit(False):
+        run = records(train(cfg, env=env))
     assert [r["mode"] for r in run] == ["curriculum"]
     assert sorted(run[0]["order"]) == [0, 1, 2]
     dist = np.array(run[0]["mrcl_distribution"][0])  # DoorKey: 5x5 -> 6x6 -> 8x8 -> 16x16
