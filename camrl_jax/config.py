@@ -201,11 +201,11 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             f"curriculum 'mrcl' is MiniGrid's mastering-rate teacher; task set {cfg.tasks!r} "
             "takes curriculum 'none' (or leave it empty)"
         )
-    for name in ("epochs", "steps_per_epoch", "updates_per_step", "update_every"):
+    for name in ("epochs", "steps_per_epoch", "updates_per_step", "update_every", "eval_every"):
         _positive(name, getattr(cfg, name))
         if not isinstance(getattr(cfg, name), int):
             raise ConfigError(f"invalid {name}={getattr(cfg, name)!r}; it must be an integer")
-    for name in ("prefill", "replay_capacity", "eval_every", "seed", "ckpt_every"):
+    for name in ("prefill", "replay_capacity", "seed", "ckpt_every"):
         _positive(name, getattr(cfg, name), allow_zero=True)
     for name in ("eval_episodes", "final_eval_episodes"):  # a run must measure something
         if not isinstance(getattr(cfg, name), int) or getattr(cfg, name) < 1:

@@ -155,7 +155,7 @@ class Trainer:
                 record = {"epoch": epoch, **self.train_epoch(epoch), **ctx.env.epoch_metrics()}
                 record.update(self.learner.diagnostics(epoch))
                 last = epoch == cfg.epochs - 1
-                if last or (epoch + 1) % max(cfg.eval_every, 1) == 0:
+                if last or (epoch + 1) % cfg.eval_every == 0:
                     episodes = cfg.final_eval_episodes if last else cfg.eval_episodes
                     began = time.perf_counter()
                     record["eval_return"], record["eval_success"] = self.evaluate(episodes)

@@ -31,6 +31,7 @@ import run  # noqa: E402
         (["--net", "huge"], ["'huge'", "paper", "metaworld"]),
         (["--tasks", "mt10", "--devices", "3"], ["devices=3", "10 tasks", "1, 2, 5, 10"]),
         (["--eval-episodes", "0"], ["eval_episodes=0", "positive integer"]),
+        (["--eval-every", "0"], ["eval_every=0"]),
         (["--final-eval-episodes", "0"], ["final_eval_episodes=0", "positive integer"]),
         (["--preset", "nope"], ["'nope'", "no_mode_switch", "lambda4_0"]),
         (["--camrl.prior", "mt99"], ["'mt99'", "mt10"]),

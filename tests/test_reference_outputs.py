@@ -8,7 +8,7 @@ recorded them. On that machine kind (the same CPU model and flags, `XLA_FLAGS`, 
 versions) the check is bitwise: records equal, every array's sha256 equal. Elsewhere XLA's CPU
 code may round differently, so numbers and sums are compared to 1e-5 and the hashes are not.
 
-The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs three of them), with
+The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs `SUITE_CASES`), with
 the suite's fast-compile XLA flags (conftest; recorded again with them after the redesign,
 whose outputs were bitwise those recorded before it). The same algorithms on Meta-World mt3
 ('mt3-<algo>', about a minute each op by op) and sac and camrl on Brax cheetah-vel on device
@@ -41,8 +41,10 @@ REFERENCE = Path(__file__).with_name("reference_outputs.json")
 ALGOS = ("sac", "camrl", "mtsac", "distral", "ac")
 FAKE_CASES = tuple(f"fake-{algo}" for algo in ALGOS)  # conftest's FakeTaskEnv
 # In the suite: the host loop's two modes and mutual evaluation (camrl's warm-up epoch is the
-# sac run's loop), a shared-network agent, the on-policy loop.
-SUITE_CASES = ("fake-camrl", "fake-mtsac", "fake-ac")
+# sac run's loop), op by op. The other fake cases (a shared-network agent, the on-policy loop:
+# 15-25 s each) run with `--check`; test_algorithms.py resumes every algorithm exactly and
+# checks the shared-network agents' first update bitwise.
+SUITE_CASES = ("fake-camrl",)
 OUTSIDE_CASES = (*(f"mt3-{algo}" for algo in ALGOS), "cheetah-vel-sac", "cheetah-vel-camrl")
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
 
