@@ -66,9 +66,9 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
     sections 2, 3): seed 0's first two draws give a parallel and then a curriculum epoch. With
     the embedding similarity (the critic cosine: the jitted run below, test_curriculum). Then,
     on the same trainer, a mutual evaluation mid-episode and one task's transitions. The run is
-    jitted, as the trainer runs of test_resume.py are: it checks the records against values
-    derived by hand, not a jitted function against op by op (the `fake-camrl` case of
-    test_reference_outputs.py runs CAMRL op by op; here that took 77 s, jitted 17 s)."""
+    jitted, as users' runs and the trainer runs of test_resume.py are: it checks the records
+    against values derived by hand, not a jitted function against op by op (the `[eager]` tests
+    of test_curriculum.py run CAMRL's functions op by op; this run took 77 s so, jitted 17 s)."""
     cfg = camrl_config(similarity="embedding").replace(out=str(tmp_path / "run"), epochs=3)
     K = cfg.steps_per_epoch
     trainer = Trainer(cfg, env=StepCounter())

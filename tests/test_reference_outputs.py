@@ -8,9 +8,11 @@ recorded them. On that machine kind (the same CPU model and flags, `XLA_FLAGS`, 
 versions) the check is bitwise: records equal, every array's sha256 equal. Elsewhere XLA's CPU
 code may round differently, so numbers and sums are compared to 1e-5 and the hashes are not.
 
-The cases run on conftest's `FakeTaskEnv` ('fake-<algo>'; the suite runs `SUITE_CASES`), with
-the suite's fast-compile XLA flags (conftest; recorded again with them after the redesign,
-whose outputs were bitwise those recorded before it). The same algorithms on Meta-World mt3
+The cases run on conftest's `FakeTaskEnv` ('fake-<algo>', all in the suite),
+jitted as users' runs are, with the suite's fast-compile XLA flags (conftest). They were
+recorded op by op before the redesign, reproduced bitwise after it, and recorded again jitted
+with these flags (op by op, `fake-camrl` was 60-75 s of the suite's time; the `[eager]` tests
+run its functions op by op). The same algorithms on Meta-World mt3
 ('mt3-<algo>', about a minute each op by op) and sac and camrl on Brax cheetah-vel on device
 ('cheetah-vel-<algo>', jitted: minutes of compiling) are checked outside it, with XLA's
 default flags: `python tests/test_reference_outputs.py --check mt3-sac ...` (fake and outside
@@ -40,11 +42,9 @@ from camrl_jax.config import ACConfig, CAMRLConfig
 REFERENCE = Path(__file__).with_name("reference_outputs.json")
 ALGOS = ("sac", "camrl", "mtsac", "distral", "ac")
 FAKE_CASES = tuple(f"fake-{algo}" for algo in ALGOS)  # conftest's FakeTaskEnv
-# In the suite: the host loop's two modes and mutual evaluation (camrl's warm-up epoch is the
-# sac run's loop), op by op. The other fake cases (a shared-network agent, the on-policy loop:
-# 15-25 s each) run with `--check`; test_algorithms.py resumes every algorithm exactly and
-# checks the shared-network agents' first update bitwise.
-SUITE_CASES = ("fake-camrl",)
+# In the suite, all five (jitted, 20 s together): the host loop's two modes and mutual
+# evaluation, a shared-network agent, Distral's two networks, the on-policy loop.
+SUITE_CASES = FAKE_CASES
 OUTSIDE_CASES = (*(f"mt3-{algo}" for algo in ALGOS), "cheetah-vel-sac", "cheetah-vel-camrl")
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
 
@@ -173,7 +173,7 @@ def test_a_run_reproduces_its_recorded_outputs(case: str) -> None:
     assert case in reference["cases"], f"no recorded outputs for {case}"
     import jax
 
-    with jax.disable_jit(True):  # as recorded, also when pytest runs without JAX_DISABLE_JIT
+    with jax.disable_jit(False):  # as recorded (module docstring)
         got = run_case(case)
     check(got, reference["cases"][case])
 
@@ -192,7 +192,7 @@ def main() -> None:
         use_fast_compile_flags()  # as in the suite
     reference = load()
     for case in args.cases:
-        eager = not case.startswith("cheetah-vel")  # Brax jitted (module docstring)
+        eager = case.startswith("mt3-")  # as recorded (module docstring)
         os.environ["JAX_DISABLE_JIT"] = "1" if eager else "0"
         import jax
 
