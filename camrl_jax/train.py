@@ -272,8 +272,7 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
         raise ConfigError("a multi-process run needs OUT: every process writes the same run")
     cfg = validate(cfg, tuple(TASK_SETS))
     run_dir = check_run_dir(run_dir_for(cfg))
-    if env is None:  # the envs will be built from cfg.tasks: refuse a device count or a
-        # prior without their tasks before
+    if env is None:  # refuse what does not fit cfg.tasks before their envs are built
         check_devices_divide(cfg.devices, len(get_task_set(cfg.tasks).tasks), cfg.tasks)
         check_prior(cfg, get_task_set(cfg.tasks).tasks)
     capacity = saved_replay_capacity(cfg, run_dir) if has_checkpoint(run_dir) else None
