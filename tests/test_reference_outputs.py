@@ -1,6 +1,6 @@
-"""Fixed-seed outputs of whole runs, recorded before the runtime was redesigned: the metrics
-records and the final checkpoint's arrays of sac, camrl, mtsac, distral and ac (sync envs, a
-budget of seconds). A change of the loop that changes any number fails here.
+"""Fixed-seed outputs of whole runs: the metrics records and the final checkpoint's arrays of
+sac, camrl, mtsac, distral and ac (sync envs, a budget of seconds). A change of the loop that
+changes any number fails here.
 
 `tests/reference_outputs.json` holds, per case, every record of `metrics.jsonl` (wall-clock
 fields left out), per checkpoint array its sha256 and float64 sum, and the machine that
@@ -8,16 +8,16 @@ recorded them. On that machine kind (the same CPU model and flags, `XLA_FLAGS`, 
 versions) the check is bitwise: records equal, every array's sha256 equal. Elsewhere XLA's CPU
 code may round differently, so numbers and sums are compared to 1e-5 and the hashes are not.
 
-The cases run on conftest's `FakeTaskEnv` ('fake-<algo>', all in the suite),
-jitted as users' runs are, with the suite's fast-compile XLA flags (conftest). They were
-recorded op by op before the redesign, reproduced bitwise after it, and recorded again jitted
+The cases run on conftest's `FakeTaskEnv` ('fake-<algo>', all in the suite), jitted as
+users' runs are, with the suite's fast-compile XLA flags (conftest). They were recorded op by
+op before the runtime was redesigned, reproduced bitwise after it, and recorded again jitted
 with these flags (op by op, `fake-camrl` was 60-75 s of the suite's time; the `[eager]` tests
-run its functions op by op). The same algorithms on Meta-World mt3
-('mt3-<algo>', about a minute each op by op) and sac and camrl on Brax cheetah-vel on device
-('cheetah-vel-<algo>', jitted: minutes of compiling) are checked outside it, with XLA's
-default flags: `python tests/test_reference_outputs.py --check mt3-sac ...` (fake and outside
-cases in separate commands); `--record` stores cases, only for a change meant to alter the
-numbers, with the reason in the commit.
+run its functions op by op). The same algorithms on Meta-World mt3 ('mt3-<algo>', about a
+minute each op by op) and sac and camrl on Brax cheetah-vel on device ('cheetah-vel-<algo>',
+jitted: minutes of compiling), recorded before the redesign, are checked outside it with
+XLA's default flags: `python tests/test_reference_outputs.py --check mt3-sac ...` (fake and
+outside cases in separate commands); `--record` stores cases, only for a change meant to alter
+the numbers, with the reason in the commit.
 """
 
 from __future__ import annotations
