@@ -172,8 +172,6 @@ def test_position_step_compiles_once_over_a_real_run():
     """Jitted run with the critic cosine: after the parallel warm-up epoch, two curriculum
     epochs with mutual evaluations keep one compilation of the position step (its inputs keep
     their shapes and shardings)."""
-    import jax
-
     with jax.disable_jit(False):
         trainer = Trainer(camrl_config(always_curriculum=True), env=FakeTaskEnv())
         trainer.prefill()
@@ -186,8 +184,6 @@ def test_position_step_compiles_once_over_a_real_run():
 def test_single_task_camrl_is_sac_record_for_record(tmp_path):
     """SPEC section 6, T = 1: every epoch is parallel, so CAMRL trains exactly like SAC (two
     real runs, jitted)."""
-    import jax
-
     records = {}
     for algo in ("camrl", "sac"):
         cfg = camrl_config(always_curriculum=True).replace(
