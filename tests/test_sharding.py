@@ -30,13 +30,17 @@ SCRIPT = ROOT / "tests" / "multidevice.py"
 
 def _env(devices: int | None) -> dict:
     """The environment of a subprocess: jit on, `devices` forced host devices (None: 1), and
-    the suite's fast-compile XLA flags (conftest): compiling the update steps is most of these
-    runs' time, and they are compared with each other, never timed."""
+    the suite's XLA flags (conftest's fast-compile flags: compiling the update steps is most of
+    these runs' time, and they are compared with each other, never timed; and any other the
+    suite runs under, such as an emulated CPU's `--xla_cpu_max_isa`)."""
     env = {k: v for k, v in os.environ.items() if k not in ("JAX_DISABLE_JIT", "XLA_FLAGS")}
     env.pop("JAX_NUM_CPU_DEVICES", None)
-    env["XLA_FLAGS"] = FAST_COMPILE_FLAGS
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    flags = [f for f in flags if not f.startswith("--xla_force_host_platform_device_count")]
+    flags += [f for f in FAST_COMPILE_FLAGS.split() if f not in flags]
     if devices:
-        env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
+        flags.append(f"--xla_force_host_platform_device_count={devices}")
+    env["XLA_FLAGS"] = " ".join(flags)
     return env
 
 

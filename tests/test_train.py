@@ -55,7 +55,7 @@ def test_run_writes_the_run_directory(tmp_path):
     assert [row[0] for row in rows[1:]] == [*names, "mean"]
     table = np.array([[float(x) for x in row[1:]] for row in rows[1:]])
     expected = np.column_stack([[*returns, returns.mean()], [*success, success.mean()]])
-    np.testing.assert_allclose(table, expected, rtol=0, atol=5e-5)
+    np.testing.assert_allclose(table, expected, rtol=0, atol=5e-5 + 1e-9)  # 4 decimals
     markdown = (run_dir / "results.md").read_text()
     assert markdown.startswith(f"# Results after epoch 2 ({last['env_steps']} env steps per task)")
     assert "1 episode per task" in markdown and "| task | mean return | success rate |" in markdown
