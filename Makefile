@@ -36,11 +36,19 @@ RUN ?=
 # any further flags, e.g. ARGS="--sac.batch-size 256 --camrl.mu1 0.1" (run.py --help)
 ARGS ?=
 
-# Every variable a user may set on make's command line; any other is refused (a typo such as
-# EPOCH=3 would otherwise run the defaults). `make help` lists them.
-USER_VARS := TASKS ALGO EPOCHS SEED SEEDS OUT ENVS PRESET NET PRIOR KAPPA RADIUS \
-	OMEGA_THROUGH_ADAM CURRICULUM CKPT_EVERY RESUME DEVICES OVERLAP EVAL_EPISODES \
-	FINAL_EVAL_EPISODES ALGOS PRESETS DISTRAL_GRID BASELINE RUN ARGS TEST_WORKERS PYTHON
+# The variables each target takes; any other is refused, an unknown one (a typo such as EPOCH=3
+# would otherwise run the defaults) and one the target does not use (`make study ALGO=sac` would
+# otherwise run without it) alike. PYTHON (the interpreter that makes .venv) every target takes.
+RUN_SETTING_VARS := TASKS EPOCHS SEED OUT ENVS NET PRIOR KAPPA RADIUS OMEGA_THROUGH_ADAM \
+	CURRICULUM CKPT_EVERY DEVICES OVERLAP EVAL_EPISODES FINAL_EVAL_EPISODES
+experiment_vars := $(RUN_SETTING_VARS) ALGO PRESET SEEDS RESUME ARGS
+compare_vars := $(RUN_SETTING_VARS) ALGOS PRESET SEEDS PRESETS DISTRAL_GRID BASELINE ARGS
+study_vars := TASKS EPOCHS SEEDS SEED OUT ENVS EVAL_EPISODES FINAL_EVAL_EPISODES ARGS
+figures_vars := RUN
+bench_vars := TASKS
+test_vars := TEST_WORKERS
+USER_VARS := $(sort PYTHON $(experiment_vars) $(compare_vars) $(study_vars) $(figures_vars) \
+	$(bench_vars) $(test_vars))
 BOOLEAN_VARS := OMEGA_THROUGH_ADAM RESUME OVERLAP DISTRAL_GRID
 # (MAKEOVERRIDES splits a value with spaces into more words: only NAME=... words count)
 given_vars := $(filter-out -%,$(foreach v,$(MAKEOVERRIDES),\
@@ -48,6 +56,12 @@ given_vars := $(filter-out -%,$(foreach v,$(MAKEOVERRIDES),\
 unknown_vars := $(filter-out $(USER_VARS),$(given_vars))
 ifneq ($(strip $(unknown_vars)),)
 $(error unknown variable $(unknown_vars); valid ones: $(USER_VARS) (see make help))
+endif
+goals := $(or $(MAKECMDGOALS),help)
+taken_vars := $(sort PYTHON $(foreach g,$(goals),$($(g)_vars)))
+unused_vars := $(sort $(filter-out $(taken_vars),$(given_vars)))
+ifneq ($(strip $(unused_vars)),)
+$(error make $(goals) does not take $(unused_vars); it takes $(taken_vars) (see make help))
 endif
 $(foreach v,$(BOOLEAN_VARS),$(if $(filter-out 1 0 true false yes no,$($(v))),\
 	$(error invalid $(v)=$($(v)); it takes 1, 0, true, false, yes or no)))
@@ -84,16 +98,24 @@ help:
 	@echo "make bench        update and end-to-end throughput benchmarks"
 	@echo "make lint|format  ruff; make setup: the .venv; make clean: remove it"
 	@echo ""
-	@echo "variables (empty = the default of camrl_jax.config, or of the run OUT resumes;"
-	@echo "booleans take 1/0, true/false, yes/no):"
-	@echo "  TASKS=(mt10; or a,b,c task names)  ALGO=(camrl)  EPOCHS=(150)  SEED=(0)  SEEDS=(1)"
-	@echo "  OUT=(runs/...; a run directory alone resumes it)  ENVS=(async)  PRESET=(default)"
-	@echo "  NET=(paper; or metaworld)  PRIOR=()  KAPPA=(preset)  RADIUS=(preset)"
-	@echo "  OMEGA_THROUGH_ADAM=(0)  CURRICULUM=(suite default)  CKPT_EVERY=(about 10 min)"
-	@echo "  RESUME=(0: 1 takes the newest resumable run)  DEVICES=(all that divide T)  OVERLAP=(1)"
-	@echo "  EVAL_EPISODES=(10)  FINAL_EVAL_EPISODES=(50)  ALGOS=$(ALGOS)  PRESETS=()"
-	@echo "  DISTRAL_GRID=(0)  BASELINE=()  RUN=()  TEST_WORKERS=$(TEST_WORKERS)"
-	@echo "  ARGS=(any further flags: .venv/bin/python experiments/run.py --help)"
+	@echo "variables, as VAR=(default; meaning): empty = the default of camrl_jax.config, or of the"
+	@echo "run OUT resumes; booleans take 1/0, true/false, yes/no:"
+	@echo "  TASKS=(mt10; or a,b,c task names)  ALGO=(camrl)  EPOCHS=(150)  SEED=(0)  ENVS=(async)"
+	@echo "  SEEDS=(1; n seeds one after another in OUT/seed<s>/)"
+	@echo "  PRESET=(default; paper also sets EPOCHS=10000 SEEDS=5)"
+	@echo "  OUT=(''; runs/<name>/; a run or a seed group alone resumes it)"
+	@echo "  PRIOR=(''; or mt10)  KAPPA=(0.01; or the preset's)  RADIUS=(0.05; or the preset's)"
+	@echo "  OMEGA_THROUGH_ADAM=(0)  CURRICULUM=(''; the suite's: mrcl on minigrid9, else none)"
+	@echo "  CKPT_EVERY=(0; checkpoint every n epochs. 0 = at the first epoch end 10 min after the last)"
+	@echo "  RESUME=(0; 1 takes the newest resumable run)  OVERLAP=(1)  NET=(paper; or metaworld)"
+	@echo "  DEVICES=(0; the most devices that divide T. On CPU 1 for the shared-network ALGOs)"
+	@echo "  EVAL_EPISODES=(10)  FINAL_EVAL_EPISODES=(50)  ALGOS=(camrl,sac)  PRESETS=('')"
+	@echo "  DISTRAL_GRID=(0)  BASELINE=('')  RUN=('')  TEST_WORKERS=($(TEST_WORKERS))"
+	@echo "  ARGS=(''; any further flags: .venv/bin/python experiments/run.py --help)"
+	@echo "each target takes only its own (any other is refused):"
+	@echo "  experiment: $(sort $(experiment_vars))"
+	@echo "  compare: $(sort $(compare_vars))"
+	@echo "  study: $(sort $(study_vars));  figures: $(figures_vars);  bench: $(bench_vars);  test: $(test_vars)"
 	@echo "exit status: the run's own (2 bad input, 1 NaN stop, 130/143 interrupted) with"
 	@echo "  .venv/bin/python experiments/run.py; make reports any failure as 2 (GNU make's rule)"
 

@@ -90,17 +90,22 @@ def _score_matrix(name: str, scores) -> np.ndarray:
 
 def _bootstrap(score_dict: dict, func, reps: int, seed: int) -> dict[str, list[Estimate]]:
     """`rliable.library.get_interval_estimates` (percentile, 95%) with a fixed seed: one
-    `Estimate` per output of `func` for each key. rliable's stratified resampling draws from
-    numpy's global generator (not from `random_state`), so that is seeded here and given back
-    its previous state afterwards."""
+    `Estimate` per output of `func` for each key. Each key gets its own bootstrap from a
+    generator freshly seeded with `seed`, so its interval depends on its own scores and the
+    seed only (not on the other keys or their order; rliable alone draws every key from one
+    stream). rliable's stratified resampling draws from numpy's global generator (not from
+    `random_state`), so that is seeded here and given back its previous state afterwards."""
     saved = np.random.get_state()
+    points, intervals = {}, {}
     try:
-        np.random.seed(seed)
-        with warnings.catch_warnings():  # arch's notice that RandomState is deprecated
-            warnings.simplefilter("ignore", FutureWarning)
-            points, intervals = rly.get_interval_estimates(
-                score_dict, func, reps=reps, random_state=np.random.RandomState(seed)
-            )
+        for key, scores in score_dict.items():
+            np.random.seed(seed)
+            with warnings.catch_warnings():  # arch's notice that RandomState is deprecated
+                warnings.simplefilter("ignore", FutureWarning)
+                p, i = rly.get_interval_estimates(
+                    {key: scores}, func, reps=reps, random_state=np.random.RandomState(seed)
+                )
+            points[key], intervals[key] = p[key], i[key]
     finally:
         np.random.set_state(saved)
     return {
@@ -118,7 +123,7 @@ def interval_estimates(
     """`scores[algo] = [R, T]` -> `{algo: {aggregate: Estimate}}` for the `AGGREGATES` (the
     optimality gap only with `gap`, i.e. for scores in [0, 1]), each with its 95%
     stratified-bootstrap CI (runs resampled within each task; rliable). R may differ between
-    algorithms."""
+    algorithms; each algorithm's CI is a function of its own scores and `seed` only."""
     names = [k for k in AGGREGATES if gap or k != "optimality gap"]
     func = lambda x: np.array([AGGREGATES[k](x) for k in names])
     matrices = {algo: _score_matrix(algo, x) for algo, x in scores.items()}

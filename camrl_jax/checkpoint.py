@@ -139,6 +139,7 @@ class Checkpointer:
                     shutil.rmtree(entry)
 
     def _purge_trash(self) -> None:
+        """Delete the steps orbax renamed into `TRASH`, and the folder (orbax makes it again)."""
         trash = self.directory / TRASH
         if distributed.is_main() and trash.is_dir():
             for entry in trash.iterdir():
@@ -146,6 +147,7 @@ class Checkpointer:
                     shutil.rmtree(entry)
                 else:
                     entry.unlink()
+            trash.rmdir()
 
     # --- restoring ----------------------------------------------------------------------------
     def restore(self, step: int | None, like: Any) -> tuple[Any, dict]:

@@ -6,8 +6,10 @@ with the field's comment. A script adds its own options as a dataclass of its ow
 Three options set defaults before the rest is read: `--preset` (CAMRL's ablation presets,
 `config.PRESETS`: the `camrl.*` defaults; `paper` also the paper's epochs and seeds), `--net`
 (`config.NETS`: `sac.hidden`), and `--out` naming a run directory that holds a checkpoint: its
-stored configuration is the default, so `--out <run>` alone resumes it. `to_args` writes a
-config back as the flags that rebuild it (compare and study start their runs with them).
+stored configuration is the default, so `--out <run>` alone resumes it; `--out` naming a seed
+group (`seed_group`: the `<out>/seed<s>/` runs of `run.py --seeds n`) makes the group's
+configuration and seed count the defaults, so `--out <group>` alone resumes the group. `to_args`
+writes a config back as the flags that rebuild it (compare and study start their runs with them).
 """
 
 from __future__ import annotations
@@ -18,8 +20,9 @@ import dataclasses
 import io
 import json
 import math
+import re
 from pathlib import Path
-from typing import Annotated, Any, TypeVar, get_type_hints
+from typing import Annotated, Any, NamedTuple, TypeVar, get_type_hints
 
 import tyro
 
@@ -30,7 +33,7 @@ from camrl_jax.config import (
     TrainConfig,
     preset,
 )
-from camrl_jax.run_dir import has_checkpoint
+from camrl_jax.run_dir import has_checkpoint, is_run_dir
 
 Options = TypeVar("Options")
 
@@ -45,18 +48,23 @@ def parse(
 ) -> tuple[Options, TrainConfig]:
     """`(options, config)` from `argv`: `options_type`'s fields and every `TrainConfig` field as
     flags, the config's defaults being `defaults` (default `TrainConfig()`) changed by
-    `--preset`, `--net` (where `options_type` has them) and a resumable `--out` (module
-    docstring). A bad preset, stored config or flag raises ConfigError in one line (tyro's own
-    report of a bad flag condensed: `_one_line`)."""
+    `--preset`, `--net` (where `options_type` has them) and a resumable `--out` or a seed group
+    (module docstring). A bad preset, stored config or flag raises ConfigError in one line
+    (tyro's own report of a bad flag condensed: `_one_line`)."""
     early = _early_options(options_type, argv)
     base = defaults or TrainConfig()
     stored = stored_run_config(early.out) if early.out else None
+    group = seed_group(early.out) if early.out and stored is None else None
     option_defaults = {}
     if stored is not None:
         base = stored
+    if group is not None:
+        base = group.config
+        if _has_field(options_type, "seeds"):
+            option_defaults["seeds"] = group.seeds
     if early.preset is not None:
         base = base.replace(camrl=preset(early.preset))
-        if early.preset == "paper" and stored is None:
+        if early.preset == "paper" and stored is None and group is None:
             base = base.replace(epochs=PAPER_PROTOCOL["epochs"])
             if _has_field(options_type, "seeds"):
                 option_defaults["seeds"] = PAPER_PROTOCOL["seeds"]
@@ -131,6 +139,51 @@ def stored_run_config(run_dir: str | Path) -> TrainConfig | None:
         return config_from_dict(stored)
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise ConfigError(f"cannot read the configuration of the run in {path}: {e}") from None
+
+
+SEED_GROUP_FILE = "seed_group.json"  # a seed group's configuration and seed count (run.py)
+_SEED_DIR = re.compile(r"seed(\d+)")
+_MOVED_ASIDE = re.compile(r"seed\d+\.interrupted-.*")
+
+
+class SeedGroup(NamedTuple):
+    """A seed group: its `config` (`out` = the group folder, `seed` = its first seed) and the
+    number of `seeds` (`seed`, `seed + 1`, ...), each a run in `<out>/seed<s>/`."""
+
+    config: TrainConfig
+    seeds: int
+
+
+def seed_group(out: str | Path) -> SeedGroup | None:
+    """The seed group in folder `out`, or None if it is not one: from its `SEED_GROUP_FILE`, or
+    (a group written before that file) from runs `seed<s>/` that are all it holds besides
+    `figures/` and folders `seed<s>.interrupted-*`, one of them with a checkpoint: the stored
+    configuration of the first such run, seeds from the lowest to the highest `s`. ConfigError
+    if the file cannot be read."""
+    out = Path(out)
+    path = out / SEED_GROUP_FILE
+    if path.is_file():
+        try:
+            stored = json.loads(path.read_text(encoding="utf-8"))
+            config = config_from_dict(stored["config"]).replace(out=str(out))
+            return SeedGroup(config, int(stored["seeds"]))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"cannot read the seed group file {path}: {e}") from None
+    if not out.is_dir() or is_run_dir(out):
+        return None
+    seeds = {}
+    for entry in out.iterdir():
+        match = _SEED_DIR.fullmatch(entry.name)
+        if match and is_run_dir(entry):
+            seeds[int(match.group(1))] = entry
+        elif entry.name != "figures" and not _MOVED_ASIDE.fullmatch(entry.name):
+            return None
+    configs = (stored_run_config(run) for _, run in sorted(seeds.items()))
+    stored = next((c for c in configs if c is not None), None)
+    if stored is None:
+        return None
+    config = stored.replace(seed=min(seeds), out=str(out))
+    return SeedGroup(config, max(seeds) - min(seeds) + 1)
 
 
 def config_from_dict(stored: dict, cls: type = TrainConfig) -> Any:

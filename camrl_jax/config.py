@@ -40,9 +40,9 @@ class SACConfig:
     batch_size: int = 128  # transitions per task per update
     init_log_alpha: float = 0.0  # initial log temperature
     target_entropy_scale: float = 1.0  # target entropy = -scale * |A|
-    log_std_min: float = -20.0
-    log_std_max: float = 2.0
-    independent_init: bool = False  # default: all tasks start from the same parameters
+    log_std_min: float = -20.0  # lower clip of the actor's log standard deviation
+    log_std_max: float = 2.0  # upper clip of the actor's log standard deviation
+    independent_init: bool = False  # each task's networks from a draw of its own (False: one)
     max_grad_norm: float = 0.0  # global-norm clipping of each network's gradient (0 = off)
     adam_eps: float = 1e-8  # Adam's epsilon
 
@@ -66,7 +66,7 @@ class DistralConfig:
     """`ALGO=distral` (Teh et al. 2017) in its SAC form: the regularised reward is
     `r + (alpha / beta) log pi_0(a|s) - (1 / beta) log pi_i(a|s)`."""
 
-    alpha: float = 0.5  # the paper's implementation details
+    alpha: float = 0.5  # weight alpha of log pi_0 in the reward (the paper's implementation)
     inv_beta: float = 1e-3  # 1/beta, the entropy cost (the grid's centre)
     lr: float = 4e-4  # epsilon, the initial learning rate (the grid's centre)
 
@@ -86,15 +86,17 @@ class CAMRLConfig:
     d: float = 200.0  # steepness of the soft rank; 0 makes every rank constant
     mu1: float = 0.01  # sparsity weight of ||b_t||_1 in term0 and Omega_t
     mu2: float = 0.01  # weight of -b . l_t in term0
-    radius: float = 0.05  # l1-ball radius of each row b_t (the paper: < 1/2)
+    # l1-ball radius of each row b_t of B, what task t passes to all the others together (the
+    # paper: < 1/2); a column, what the others pass to t (Eq. 3), sums to at most (T-1) radius
+    radius: float = 0.05
     kappa: float = 0.01  # weight of Omega_t in the curriculum actor loss (SPEC section 6)
     omega_through_adam: bool = False  # Omega's parameter terms in the loss Adam sees (literal form)
     fw_iters: int = 10  # Frank-Wolfe iterations per position
     weights: str = "kendall"  # lambda_k: 'kendall' (uncertainty) or 'fixed' (the fallback)
     zero_lambdas: tuple[int, ...] = ()  # ablations: these lambda_k are forced to 0
     always_curriculum: bool = False  # no mode switch: every post-warm-up epoch is curriculum
-    similarity: str = "critic_cosine"  # one of camrl_jax.camrl.transfer.SIMILARITIES
-    prior: str = ""  # "" or a prior ranking name (see camrl_jax.camrl.prior), adds term5
+    similarity: str = "critic_cosine"  # sim(j, t) of term4: critic_cosine, actor_cosine, embedding
+    prior: str = ""  # '' (none) or mt10 (camrl_jax/camrl/priors/): adds the prior ranking term5
     mutual_pairs: int = 3  # random task pairs mutually evaluated at the end of each epoch
     mutual_episodes: int = 1  # episodes per direction of a pair
     mutual_horizon: int = 200  # step cap of a mutual-evaluation episode
@@ -114,10 +116,13 @@ PRESETS: dict[str, dict] = {
     "lambda2_0": {"zero_lambdas": (2,)},
     "lambda3_0": {"zero_lambdas": (3,)},
     "lambda4_0": {"zero_lambdas": (4,)},
-    # Beyond the paper: rows of B in the l1-ball of radius 1, so that sum_j B_jt w_j can be a
-    # real mixture of other tasks' actors, and kappa set so that Omega's parameter-space
-    # gradient equals the policy gradient in norm at the first curriculum position (measured
-    # on mt3, seed 0: omega_pull_ratio 0.0041 there at kappa=0.01, so kappa = 0.01 / 0.0041).
+    # Beyond the paper: rows of B in the l1-ball of radius 1, and kappa set so that Omega's
+    # parameter-space gradient equals the policy gradient in norm at the first curriculum
+    # position (measured on mt3, seed 0: omega_pull_ratio 0.0041 there at kappa=0.01, so
+    # kappa = 0.01 / 0.0041). The radius bounds a row b_t, what task t passes to all the others
+    # together; Eq. 3's target sum_{j in P} B_jt w_j sums a column, each entry at most the
+    # radius, so its weights total at most |P| radius <= (T-1) radius: at 0.05, 0.1 on mt3, far
+    # from a mixture of other tasks' actors (weights summing to 1); at radius 1 it can be one.
     "transfer": {"radius": 1.0, "kappa": 2.5},
 }
 
@@ -153,14 +158,20 @@ class TrainConfig:
     eval_every: int = 10  # evaluate every this many epochs (and after the last)
     eval_episodes: int = 10  # deterministic evaluation episodes per task (SPEC section 12)
     final_eval_episodes: int = 50  # the same, in the evaluation after the last epoch
-    seed: int = 0
+    seed: int = 0  # seeds networks, sampling and the environments (goals, resets)
     envs: str = "async"  # async (a worker process per task) or sync (in-process)
     curriculum: str = ""  # MiniGrid: mrcl (mastering-rate teacher) or none; '' = suite's
     on_device: bool = True  # Brax: run each epoch on device (False: step it from Python)
-    devices: int = 0  # task-axis devices; must divide T; 0 = the most available that divide T
+    # task-axis devices; must divide T; 0 = the most available that divide T (on a CPU, one
+    # process: 1 for the shared-network algorithms, whose all-reduce costs more than it gains)
+    devices: int = 0
     overlap: bool = True  # act with the previous update's parameters while the next one runs
-    out: str = ""  # run directory; "" = runs/<tasks>-<algo>-seed<seed>-<timestamp>
-    ckpt_every: int = 0  # checkpoint every this many epochs (0: ~10 min), the first and the last
+    # run directory; "" = runs/<tasks>-<algo>-seed<seed>-<timestamp> (several seeds: the seed
+    # group, runs/<tasks>-<algo>-<timestamp>/seed<s>/); a run or a seed group alone resumes it
+    out: str = ""
+    # checkpoint after the first epoch, every this many epochs and after the last (0: at the
+    # first epoch end 10 minutes or more after the last checkpoint)
+    ckpt_every: int = 0
     progress: bool = True  # show a progress bar
     sac: SACConfig = field(default_factory=SACConfig)
     camrl: CAMRLConfig = field(default_factory=CAMRLConfig)

@@ -17,21 +17,37 @@ def _episodes(n) -> str:
     return "an unrecorded number of episodes" if n is None else f"{n} episode{'s' * (n != 1)}"
 
 
-def write_results(run_dir: Path, task_names, record: dict) -> None:
+def _budget(record: dict, steps_per_epoch: int | None) -> str:
+    """The record's env steps per task as `metrics.jsonl` counts them, split into training and
+    random prefill steps where `steps_per_epoch` is known."""
+    steps = record.get("env_steps")
+    if steps is None:
+        return "an unrecorded number of env steps per task"
+    text = f"{steps:,} env steps per task"
+    trained = None if steps_per_epoch is None else (record["epoch"] + 1) * steps_per_epoch
+    if trained is not None and steps >= trained:
+        prefill = steps - trained
+        text += f": {trained:,} training steps" + (
+            f" and {prefill:,} random prefill steps" if prefill else ""
+        )
+    return text + "; evaluation not counted"
+
+
+def write_results(run_dir: Path, task_names, record: dict, steps_per_epoch=None) -> None:
     """Write `results.md` and `results.csv` from an epoch record holding `eval_return` and
-    `eval_success` (`[T]` each), overwriting the previous table."""
+    `eval_success` (`[T]` each), overwriting the previous table; `steps_per_epoch` (the run's)
+    splits the env steps into training and prefill steps."""
     returns = np.asarray(record["eval_return"], float)
     success = np.asarray(record["eval_success"], float)
     run_dir = Path(run_dir)
     with open(run_dir / "results.csv", "w", newline="", encoding="utf-8") as f:
-        writer = csv.writer(f)
+        writer = csv.writer(f, lineterminator="\n")
         writer.writerow(["task", "mean_return", "success_rate"])
         for name, r, s in zip(task_names, returns, success):
             writer.writerow([name, f"{r:.4f}", f"{s:.4f}"])
         writer.writerow(["mean", f"{np.mean(returns):.4f}", f"{np.mean(success):.4f}"])
     lines = [
-        f"# Results after epoch {record['epoch'] + 1} ({record.get('env_steps', '?')} env steps "
-        "per task)",
+        f"# Results after epoch {record['epoch'] + 1} ({_budget(record, steps_per_epoch)})",
         "",
         f"Deterministic-policy evaluation, {_episodes(record.get('eval_episodes'))} per task "
         "(a success rate is the fraction of them that succeeded); one run, one seed.",

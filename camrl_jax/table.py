@@ -28,11 +28,18 @@ _LATEX_SPECIAL = {
     "}": r"\}",
     "~": r"\textasciitilde{}",
     "^": r"\textasciicircum{}",
+    # the default (OT1) font encoding prints these as other glyphs ("¿", "¡", "—") or, for the
+    # Unicode minus, not at all
+    ">": r"\textgreater{}",
+    "<": r"\textless{}",
+    "|": r"\textbar{}",
+    "−": "$-$",
 }
 
 
 def latex_escape(text: str) -> str:
-    """`text` with LaTeX's special characters (`\\ & % $ # _ { } ~ ^`) escaped."""
+    """`text` with LaTeX's special characters (`\\ & % $ # _ { } ~ ^`) escaped, and `> < |`
+    and the Unicode minus written so that the default font encoding prints them."""
     return "".join(_LATEX_SPECIAL.get(ch, ch) for ch in str(text))
 
 
@@ -131,8 +138,11 @@ class Table:
         return tables_to_csv([self])
 
 
-def _number(value: float) -> str:
-    return "" if np.isnan(value) else repr(float(value))
+def csv_number(value) -> str:
+    """A number as a CSV cell: exact (the shortest repr of the float), a NaN as an empty cell,
+    so that `pandas.read_csv` reads a float column (never numpy's `np.float64(...)` repr)."""
+    value = float(value)
+    return "" if math.isnan(value) else repr(value)
 
 
 def tables_to_csv(tables: Sequence[Table]) -> str:
@@ -149,7 +159,7 @@ def tables_to_csv(tables: Sequence[Table]) -> str:
     for t in tables:
         for r, row in enumerate(t.rows):
             pairs = zip(t.mean[r], t.se[r])
-            writer.writerow([t.name, row, *(_number(x) for p in pairs for x in p)])
+            writer.writerow([t.name, row, *(csv_number(x) for p in pairs for x in p)])
     return out.getvalue()
 
 
@@ -199,7 +209,7 @@ def text_table_latex(
 ) -> str:
     """The same as a booktabs `table*`, a rule above the last `summary_rows` rows; cells and
     caption are escaped unless `escape` is off (they are LaTeX already)."""
-    esc = (lambda t: latex_escape(t).replace("−", "$-$")) if escape else str
+    esc = latex_escape if escape else str
     body = [" & ".join(map(esc, cells)) + r" \\" for cells in rows]
     if summary_rows:
         body.insert(len(body) - summary_rows, r"\midrule")
@@ -279,5 +289,5 @@ def comparison_csv(c: Comparison) -> str:
             entries.append((f"P(X > {c.baseline})", c.improvement[column]))
         entries += [(f"paired {m} - {c.baseline}", e) for m, e in c.paired.get(column, {}).items()]
         for name, e in entries:
-            writer.writerow([column, name, *(repr(float(v)) for v in e)])
+            writer.writerow([column, name, *(csv_number(v) for v in e)])
     return out.getvalue()

@@ -30,7 +30,7 @@ from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, TrainConfig, validat
 from camrl_jax.envs import TASK_SETS, TaskEnv, get_task_set
 from camrl_jax.errors import NonFiniteError  # re-exported: `from camrl_jax.train import`
 from camrl_jax.interrupt import RunInterrupted, StopRequest
-from camrl_jax.logging import provenance
+from camrl_jax.logging import provenance, record_start
 from camrl_jax.loop.context import RunContext, suite_of
 from camrl_jax.loop.device import DeviceEnvLoop
 from camrl_jax.loop.host import HostEnvLoop
@@ -137,7 +137,11 @@ class Trainer:
                 if distributed.is_main():
                     keep_metrics_before(run_dir / "metrics.jsonl", self.ctx.epoch)
                     print(f"resuming {run_dir} after epoch {self.ctx.epoch}", file=sys.stderr)
-            recorder.open(self.describe())
+            first = None  # the first start's provenance, which config.json keeps
+            if distributed.is_main():
+                config = dataclasses.asdict(self.cfg)
+                first = record_start(run_dir, config, self.ctx.epoch if resumed else None)
+            recorder.open(self.describe(first))
             self._train(recorder, resumed, stop or StopRequest())
         finally:
             recorder.close()
@@ -240,8 +244,9 @@ class Trainer:
         self.loop.load_env_state(host["env"])
         self.schedule.load(arrays, host)
 
-    def describe(self) -> dict:
-        """What `config.json` records: the config, the tasks and the resolved sizes."""
+    def describe(self, first_provenance: dict | None = None) -> dict:
+        """What `config.json` records: the config, the tasks, the resolved sizes and the
+        provenance of the run's first start (`first_provenance`; None: this process's)."""
         ctx, learner = self.ctx, self.learner
         return {
             "config": dataclasses.asdict(self.cfg),
@@ -251,7 +256,7 @@ class Trainer:
             "devices": [str(d) for d in ctx.mesh.devices.flat],
             "acting_device": str(learner.policies.device or "the task mesh"),
             "processes": ctx.processes,
-            "provenance": provenance(),
+            "provenance": first_provenance or provenance(),
             **self.schedule.describe(),
             **({"loop": "on-device"} if self.loop.kind == "device" else {}),
         }

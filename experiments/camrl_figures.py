@@ -3,8 +3,12 @@
 (I_mul and its three terms), `frank_wolfe_convergence` (objective and gap per Frank-Wolfe
 iteration, the appendix figure), `soft_rank_curves` (the tanh rank function for several d,
 Figure 2) and `diagnostic_curves` (what Omega does to the actors: their squared norms, dead
-units and Omega's gradient ratio per task, for CAMRL and SAC runs alike). Every figure
-function writes one PNG and returns the arrays it plotted.
+units and Omega's gradient ratio per task, for CAMRL and SAC runs alike). Each takes a run or
+seeds of one run: `i_mul_curves` and `diagnostic_curves` draw the mean over the seeds,
+`transfer_rank` and `frank_wolfe_convergence` the first seed's records, saying so in the
+title. Epochs are drawn numbered from 1 (the record's `epoch` + 1); arguments and returned
+`epochs` are the records' 0-based ones. Every figure function writes one PNG and returns the
+arrays it plotted.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
-from plots import STYLE, Run, as_array, integer_x, load_run, save, task_ticks
+from plots import STYLE, Run, as_array, as_runs, first_seed, integer_x, save, task_ticks, title
 
 from camrl_jax import soft_rank
 from camrl_jax.camrl.ranking import hard_rank
@@ -65,11 +69,12 @@ def _annotate(ax, image, matrix, text, size: int) -> None:
             ax.text(t, s, text(v), ha="center", va="center", fontsize=size, color=color)
 
 
-def transfer_rank(run, out: Path, epoch: int | None = None) -> dict:
-    """`B - I` beside `PR` at `epoch` (default: the last), rows = source task s (row of B,
-    policy of p), columns = target task t; unmeasured PR entries grey. Returns `epoch`,
-    `b_minus_i [T, T]`, `performance [T, T]` (NaN = not measured) and `pr [T, T]`."""
-    run = load_run(run)
+def transfer_rank(runs, out: Path, epoch: int | None = None, name=None) -> dict:
+    """`B - I` beside `PR` of the first of `runs` at `epoch` (default: the last), rows = source
+    task s (row of B, policy of p), columns = target task t; unmeasured PR entries grey.
+    Returns `epoch`, `b_minus_i [T, T]`, `performance [T, T]` (NaN = not measured), `pr`."""
+    runs = as_runs(runs)
+    run = runs[0]
     rec = _camrl_record(run, epoch)
     b_minus_i = as_array(rec["transfer"])
     num = b_minus_i.shape[0]
@@ -105,7 +110,10 @@ def transfer_rank(run, out: Path, epoch: int | None = None) -> dict:
         fig.legend(
             handles=[Patch(color="lightgrey", label="PR: not measured")], loc="outside lower center"
         )
-        fig.suptitle(f"Transfer matrix and mutual-evaluation ranks, epoch {rec['epoch']}")
+        shown = f"epoch {rec['epoch'] + 1}, {first_seed(runs)}"
+        title(
+            fig, f"{name or run.algo}: transfer matrix and mutual-evaluation ranks, {shown}", runs
+        )
         save(fig, out)
     return {"epoch": rec["epoch"], "b_minus_i": b_minus_i, "performance": perf, "pr": pr}
 
@@ -124,47 +132,66 @@ def _spans(epochs: np.ndarray, flags: np.ndarray) -> list[tuple[float, float]]:
     return spans
 
 
-def i_mul_curves(run, out: Path) -> dict:
-    """`I_mul` and its three terms (SPEC section 3) over epochs, curriculum epochs shaded and
-    the end of the warm-up marked. Returns `epochs [E]`, `i_mul [E]`, `terms [E, 3]`,
-    `curriculum [E]` (bool)."""
-    run = load_run(run)
-    recs = [r for r in run.records if "i_mul" in r]
-    epochs = np.array([r["epoch"] for r in recs])
-    i_mul = as_array([r["i_mul"] for r in recs])
-    terms = as_array([r["i_mul_terms"] for r in recs]).reshape(len(recs), 3)
-    curriculum = np.array([r.get("mode") == "curriculum" for r in recs])
-    warmup = run.config.get("config", {}).get("camrl", {}).get("warmup_epochs")
+def i_mul_curves(runs, out: Path, name=None) -> dict:
+    """`I_mul` and its three terms (SPEC section 3) over the epochs every seed of `runs`
+    records, mean over the seeds (with several, each seed's curves faint), curriculum epochs
+    shaded (darker where more seeds are in curriculum mode) and the end of the warm-up marked.
+    Returns `epochs [E]`, `i_mul [E]` and `terms [E, 3]` (means over seeds), `curriculum [E]`
+    (the fraction of seeds in curriculum mode), `seeds_i_mul [S, E]`, `seeds_terms [S, E, 3]`."""
+    runs = as_runs(runs)
+    by_epoch = [{r["epoch"]: r for r in run.records if "i_mul" in r} for run in runs]
+    epochs = np.array(sorted(set.intersection(*(set(b) for b in by_epoch))), int)
+    recs = [[b[e] for e in epochs] for b in by_epoch]  # [S][E]
+    i_mul = as_array([[r["i_mul"] for r in rs] for rs in recs]).reshape(len(runs), len(epochs))
+    terms = as_array([[r["i_mul_terms"] for r in rs] for rs in recs])
+    terms = terms.reshape(len(runs), len(epochs), 3)
+    modes = np.array([[r.get("mode") == "curriculum" for r in rs] for rs in recs], bool)
+    warmup = runs[0].config.get("config", {}).get("camrl", {}).get("warmup_epochs")
+    several, xs = len(runs) > 1, epochs + 1
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(11, 5.5), layout="constrained")
-        spans, whole_height = _spans(epochs, curriculum), ax.get_xaxis_transform()
-        ax.broken_barh(spans, (0, 1), transform=whole_height, color="tab:green", alpha=0.18)
-        ax.bar(0, 0, color="tab:green", alpha=0.18, label="curriculum epoch")  # legend entry
+        shading = {"transform": ax.get_xaxis_transform(), "color": "tab:green"}
+        for flags in modes:
+            ax.broken_barh(_spans(xs, flags), (0, 1), alpha=0.12 if several else 0.18, **shading)
         if warmup:
             label = f"end of warm-up ({warmup} epochs)"
-            ax.axvline(warmup - 0.5, color="grey", linestyle=":", linewidth=1.5, label=label)
-        for k in range(3):
-            ax.plot(epochs, terms[:, k], color=f"C{k}", label=f"term {TERM_LABELS[k]}")
-        ax.plot(epochs, i_mul, color="black", linewidth=2.2, label="I_mul = mean of the terms")
+            ax.axvline(warmup + 0.5, color="grey", linestyle=":", linewidth=1.5, label=label)
+        curves = [(terms[..., k], f"C{k}", 1.5, f"term {TERM_LABELS[k]}") for k in range(3)]
+        curves.append((i_mul, "black", 2.2, "I_mul = mean of the terms"))
+        for values, color, width, label in curves:
+            for seed in values if several else ():
+                ax.plot(xs, seed, color=color, linewidth=0.8, alpha=0.3)
+            ax.plot(xs, values.mean(axis=0), color=color, linewidth=width, label=label)
         ax.set_xlabel("epoch")
         ax.set_ylabel("value")
         integer_x(ax)
         ax.grid(alpha=0.3)
-        fig.legend(loc="outside lower center", ncol=3)
-        fig.suptitle(
-            f"I_mul and its terms ({int(curriculum.sum())} of {len(recs)} epochs "
-            "in curriculum mode)"
+        shade = "curriculum epoch" + (" (darker: more seeds)" if several else "")
+        handles = [Patch(color="tab:green", alpha=0.18, label=shade)]
+        fig.legend(
+            handles=handles + ax.get_legend_handles_labels()[0], loc="outside lower center", ncol=3
         )
+        shown = f"mean of {len(runs)} seeds, thin: each seed" if several else first_seed(runs)
+        count = f"{int(modes.sum())} of {modes.size} {'seed-' if several else ''}epochs"
+        text = f"{name or runs[0].algo}: I_mul and its terms, {shown} ({count} in curriculum mode)"
+        title(fig, text, runs)
         save(fig, out)
-    return {"epochs": epochs, "i_mul": i_mul, "terms": terms, "curriculum": curriculum}
+    return {
+        "epochs": epochs,
+        "i_mul": i_mul.mean(axis=0),
+        "terms": terms.mean(axis=0),
+        "curriculum": modes.mean(axis=0),
+        "seeds_i_mul": i_mul,
+        "seeds_terms": terms,
+    }
 
 
 # --- 4. Frank-Wolfe convergence --------------------------------------------------------------
-def _fw_panel(ax, values: np.ndarray, gaps: np.ndarray, title: str) -> list:
+def _fw_panel(ax, values: np.ndarray, gaps: np.ndarray, heading: str) -> list:
     """One position: J per iteration (left axis), the gap on a log right axis; the lines."""
     iters = np.arange(len(values))
     (value_line,) = ax.plot(iters, values, marker="o", color="C0", label="objective J(b_k)")
-    ax.set(title=title, xticks=iters, xlabel="Frank-Wolfe iteration k")
+    ax.set(title=heading, xticks=iters, xlabel="Frank-Wolfe iteration k")
     ax.set_ylabel("J", color="C0")
     ax.grid(alpha=0.3)
     gap_ax = ax.twinx()
@@ -177,12 +204,13 @@ def _fw_panel(ax, values: np.ndarray, gaps: np.ndarray, title: str) -> list:
     return [value_line, gap_line]
 
 
-def frank_wolfe_convergence(run, out: Path, max_positions: int = 8) -> dict:
+def frank_wolfe_convergence(runs, out: Path, max_positions: int = 8, name=None) -> dict:
     """Objective `J(b_k)` and gap `<g_k, b_k - s_k>` (log scale) per Frank-Wolfe iteration,
-    one panel per curriculum position, up to `max_positions` spread evenly over the run.
-    Returns `epochs [P]`, `positions [P]` (0-based), `tasks [P]`, `values [P, M]`,
-    `gaps [P, M]`."""
-    run = load_run(run)
+    one panel per curriculum position of the first of `runs`, up to `max_positions` spread
+    evenly over the run. Returns `epochs [P]`, `positions [P]` (0-based), `tasks [P]`,
+    `values [P, M]`, `gaps [P, M]`."""
+    runs = as_runs(runs)
+    run = runs[0]
     found = [(r["epoch"], i, p) for r in run.records for i, p in enumerate(r.get("positions", []))]
     if not found:
         raise ValueError(f"{run.path} has no curriculum epoch")
@@ -203,10 +231,11 @@ def frank_wolfe_convergence(run, out: Path, max_positions: int = 8) -> dict:
         for ax in axes.flat[len(chosen) :]:
             ax.set_visible(False)
         for k, (e, i, p) in enumerate(chosen):
-            title = f"epoch {e}, position {i + 1}: {run.task_names[p['task']]}"
-            lines = _fw_panel(axes.flat[k], result["values"][k], result["gaps"][k], title)
+            panel = f"epoch {e + 1}, position {i + 1}: {run.task_names[p['task']]}"
+            lines = _fw_panel(axes.flat[k], result["values"][k], result["gaps"][k], panel)
         fig.legend(handles=lines, loc="outside lower center", ncol=2)
-        fig.suptitle(f"Frank-Wolfe convergence, {len(chosen)} of {len(found)} curriculum positions")
+        shown = f"{len(chosen)} of {len(found)} curriculum positions, {first_seed(runs)}"
+        title(fig, f"{name or run.algo}: Frank-Wolfe convergence, {shown}", runs)
         save(fig, out)
     return result
 
@@ -265,12 +294,12 @@ DIAGNOSTIC_LABELS = {
 }
 
 
-def diagnostic_curves(runs, out: Path) -> dict | None:
+def diagnostic_curves(runs, out: Path, name=None) -> dict | None:
     """`diagnostics.png`: one panel per recorded diagnostic (`DIAGNOSTIC_LABELS`), one line per
     task, the mean over the seeds `runs` at each epoch that records it (the gradient ratio only
     in curriculum epochs, log scale). Returns `{key: (epochs [E], mean [E, T])}`, or None (and
     draws nothing) if no run records any diagnostic."""
-    runs = [load_run(r) for r in runs]
+    runs = as_runs(runs)
     names, curves = runs[0].task_names, {}
     for key in DIAGNOSTIC_LABELS:
         by_epoch = [{r["epoch"]: as_array(r[key]) for r in run.records if key in r} for run in runs]
@@ -290,8 +319,8 @@ def diagnostic_curves(runs, out: Path) -> dict | None:
         )
         for ax, (key, (epochs, mean)) in zip(axes.flat, curves.items()):
             marker = "." if len(epochs) < 40 else None
-            for t, name in enumerate(names):
-                ax.plot(epochs, mean[:, t], color=f"C{t % 10}", marker=marker, label=name)
+            for t, task in enumerate(names):
+                ax.plot(epochs + 1, mean[:, t], color=f"C{t % 10}", marker=marker, label=task)
             if key.startswith("omega_"):
                 ax.set_yscale("log")
             ax.set_title(DIAGNOSTIC_LABELS[key])
@@ -300,6 +329,7 @@ def diagnostic_curves(runs, out: Path) -> dict | None:
             integer_x(ax)
         ncol = min(len(names), 5)
         fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="outside lower center", ncol=ncol)
-        fig.suptitle(f"{runs[0].algo}: network diagnostics per task, mean over {len(runs)} seed(s)")
+        shown = "mean over seeds" if len(runs) > 1 else first_seed(runs)
+        title(fig, f"{name or runs[0].algo}: network diagnostics per task, {shown}", runs)
         save(fig, out)
     return curves

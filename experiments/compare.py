@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report import command_line
 from tables import (
     ABLATION_PREFIX,
     TableError,
@@ -104,6 +105,11 @@ def set_aside_if_unresumable(run_dir: Path) -> None:
         print(f"{run_dir} was interrupted before its first checkpoint: moved to {aside}")
 
 
+def start_run(cmd: list[str]) -> int:
+    """One `run.py` command in its own process; its exit code."""
+    return subprocess.run(cmd).returncode
+
+
 def run_plan(plan: dict) -> int:
     """Train every run of `plan` (`{(column, seed): (run_dir, cfg, run.py options)}`) that has
     not finished, one process each (a fresh JAX runtime; env workers fork cleanly): an
@@ -120,7 +126,7 @@ def run_plan(plan: dict) -> int:
         set_aside_if_unresumable(run_dir)
         cmd = [sys.executable, str(Path(__file__).parent / "run.py"), *options]
         with StopRequest():  # (the first signal is the run's to handle; a second stops here too)
-            code = subprocess.run(cmd).returncode
+            code = start_run(cmd)
         if code:
             print(f"error: run {column} seed {seed} failed (exit code {code})", file=sys.stderr)
             return code
@@ -256,7 +262,7 @@ def _main(argv=None) -> int:
     columns = algorithm_columns(args)
     algos = {c: r for c, r in runs.items() if c in columns}
     presets = {c[len(ABLATION_PREFIX) :]: r for c, r in runs.items() if c not in algos}
-    common = dict(suite=suite, reps=args.bootstrap_reps)
+    common = dict(suite=suite, reps=args.bootstrap_reps, command=command_line(__file__, argv))
     if algos:
         print(algorithm_table(out, algos, baseline=args.baseline, run_dirs=dirs, **common))
         print(f"table written to {out / 'compare.md'}")
@@ -279,9 +285,9 @@ def _figures(dirs: dict, out: Path, reps: int) -> None:
 
         for name, path in comparison_figures(dirs, out, reps=reps).items():
             print(f"figure {name}: {path}")
-        for paths in dirs.values():
+        for column, paths in dirs.items():
             if len(paths) > 1:
-                make_figures(paths, Path(paths[0]).parent / "figures")
+                make_figures(paths, Path(paths[0]).parent / "figures", name=column)
         print(f"seed-group figures in {out.parent}/<column>/figures/")
     except Exception as e:  # the runs are complete; never lose them over a plot
         print(f"warning: figures not drawn ({type(e).__name__}: {e})", file=sys.stderr)

@@ -9,12 +9,17 @@ One run's figures go to `<RUN>/figures/`; several runs' to a directory of their 
 `<common parent>/figures-<n>-runs-<digest>/` (with `runs.txt` listing them), never over a
 run's own figures. Per run or seed group (`make_figures`):
 - `curves.png`: the mean over tasks of the evaluation success rate (suites with a success flag),
-  the evaluation return and the training return, with a 95% bootstrap band over seeds;
-- `rewards.png`, `success.png`: per-task small multiples, mean and standard error over seeds;
+  the evaluation return and the training return, with a 95% bootstrap band over seeds (none
+  for one seed, and the title says so);
+- `rewards.png`, `success.png`: per-task small multiples, mean and standard error over seeds
+  (success rates on a fixed [0, 1] axis);
 - `diagnostics.png`: each task's actor `||w||^2`, dead first-layer units and (CAMRL's
   curriculum epochs) Omega's gradient ratio over epochs, mean over seeds;
-- for CAMRL, from the first run: `transfer_rank.png`, `i_mul.png`, `frank_wolfe.png`
-  (experiments/camrl_figures.py).
+- for CAMRL (experiments/camrl_figures.py): `i_mul.png` (mean over seeds, each seed faint),
+  `transfer_rank.png` and `frank_wolfe.png` (the first seed's, as their titles say).
+Every title names the configuration (`name`, default the algorithm) and, on a second line, the
+budget and seeds from `config.json`; an epoch axis counts epochs from 1, an env-step axis as
+`metrics.jsonl`'s `env_steps` does (per task, prefill included).
 `comparison_figures` (`make compare`) draws every column's task-mean curves in one figure, the
 rliable interval estimates of the final scores and their performance profiles. Every figure
 function writes one PNG and returns the arrays it plotted.
@@ -41,7 +46,22 @@ from camrl_figures import (  # noqa: F401  (part of this module's interface)
     soft_rank_curves,
     transfer_rank,
 )
-from plots import STYLE, Run, as_array, integer_x, load_run, save
+from plots import (
+    STYLE,
+    SUCCESS_YLIM,
+    X_LABELS,
+    FigureError,
+    Run,
+    as_array,
+    as_runs,
+    check_same_settings,
+    first_seed,
+    integer_x,
+    load_run,
+    save,
+    title,
+    x_values,
+)
 from rliable import plot_utils
 from tables import SUCCESS_SUITES, load_runs, score_metric
 
@@ -52,7 +72,6 @@ from camrl_jax.aggregate import (
     mean_se,
     performance_profiles,
 )
-from camrl_jax.config import config_differences
 from camrl_jax.envs.registry import suite_of_tasks
 
 LABELS = {
@@ -61,26 +80,6 @@ LABELS = {
     "train_return": "training return",
     "train_success": "training success rate",
 }
-
-
-class FigureError(ValueError):
-    """Runs that cannot be drawn together; the message names the runs and the fields."""
-
-
-def check_same_settings(runs: list[Run]) -> None:
-    """Raise `FigureError` unless every run has the first one's settings (seed and directory
-    aside), naming each differing field."""
-    first = runs[0].config.get("config", {})
-    for run in runs[1:]:
-        differ = config_differences(first, run.config.get("config", {}), ignore=("seed", "out"))
-        if differ:
-            shown = "; ".join(f"{name}: {a!r} against {b!r}" for name, a, b in differ)
-            raise FigureError(
-                f"{run.path} and {runs[0].path} are not seeds of one configuration: they "
-                f"differ in {shown}"
-            )
-        if run.task_names != runs[0].task_names:
-            raise FigureError(f"{run.path} has tasks {run.task_names}, {runs[0].path} has others")
 
 
 def has_success(run: Run) -> bool:
@@ -95,14 +94,13 @@ def _stack(runs: list[Run], key: str, x: str):
     values = np.array([[as_array(b[e][key]) for e in epochs] for b in by_epoch], float)
     values = values.reshape(len(runs), len(epochs), len(runs[0].task_names))
     steps = np.array([by_epoch[0][e].get("env_steps", np.nan) for e in epochs], float)
-    epochs = np.asarray(epochs)
-    return epochs, (epochs if x == "epoch" else steps), values
+    return np.asarray(epochs), x_values(epochs, steps, x), values
 
 
 # --- per-task small multiples ---------------------------------------------------------------
 def reward_stats(runs: list[Run], key: str, x: str = "epoch") -> dict | None:
     """`key` (a per-task list) over the epochs that record it, mean and SE over `runs`:
-    `epochs [E]`, `x [E]` (epochs, or env steps per task), `mean [E, T]`, `se [E, T]`."""
+    `epochs [E]` (as recorded, from 0), `x [E]` (`x_values`), `mean [E, T]`, `se [E, T]`."""
     by_epoch = [{r["epoch"]: r for r in run.records if r.get(key) is not None} for run in runs]
     epochs = sorted(set().union(*by_epoch))
     if not epochs:
@@ -115,21 +113,20 @@ def reward_stats(runs: list[Run], key: str, x: str = "epoch") -> dict | None:
                 values[s, e] = as_array(recs[epoch][key])
                 steps[e] = recs[epoch].get("env_steps", np.nan)
     mean, se = mean_se(values)
-    epochs = np.asarray(epochs)
-    return {"epochs": epochs, "x": epochs if x == "epoch" else steps, "mean": mean, "se": se}
+    return {"epochs": np.asarray(epochs), "x": x_values(epochs, steps, x), "mean": mean, "se": se}
 
 
-def task_curves(runs, out: Path, keys, ylabel: str, x: str = "epoch") -> dict:
+def task_curves(runs, out: Path, keys, ylabel: str, x: str = "epoch", name=None) -> dict:
     """Per-task curves of the per-task record entries `keys` over epochs (or env steps), mean
-    and SE over the seeds `runs`, one subplot per task (5 a row). Returns `{key:
-    reward_stats(...)}` for the keys recorded."""
-    runs = [load_run(r) for r in runs]
-    names = runs[0].task_names
+    and SE over the seeds `runs` (one seed: its curve, no band), one subplot per task (5 a
+    row); success rates on `SUCCESS_YLIM`. Returns `{key: reward_stats(...)}` for the keys
+    recorded."""
+    runs = as_runs(runs)
+    names, band = runs[0].task_names, len(runs) > 1
     for r in runs[1:]:
         if r.task_names != names:
             raise ValueError(f"{r.path} has tasks {r.task_names}, {runs[0].path} has {names}")
-    if x not in ("epoch", "env_steps"):
-        raise ValueError(f"x={x!r}: choose 'epoch' or 'env_steps'")
+    x_values([], [], x)  # checks x
     curves = {k: c for k in keys if (c := reward_stats(runs, k, x))}
     num = len(names)
     cols = min(num, 5)
@@ -146,35 +143,39 @@ def task_curves(runs, out: Path, keys, ylabel: str, x: str = "epoch") -> dict:
                 ok = np.isfinite(c["mean"][:, t]) & np.isfinite(c["x"])  # join across gaps
                 xs, m, e = c["x"][ok], c["mean"][ok, t], c["se"][ok, t]
                 marker = "." if len(xs) < 40 else None
-                ax.plot(xs, m, color=f"C{k}", marker=marker, label=f"{LABELS[key]} (mean)")
-                ax.fill_between(xs, m - e, m + e, color=f"C{k}", alpha=0.25, label="± SE")
+                label = f"{LABELS[key]} (mean)" if band else LABELS[key]
+                ax.plot(xs, m, color=f"C{k}", marker=marker, label=label)
+                if band:
+                    ax.fill_between(xs, m - e, m + e, color=f"C{k}", alpha=0.25, label="± SE")
             ax.set_title(names[t])
             ax.grid(alpha=0.3)
             integer_x(ax)
+            if all(key.endswith("success") for key in curves):
+                ax.set_ylim(*SUCCESS_YLIM)
             if t % cols == 0:
                 ax.set_ylabel(ylabel)
             if t >= num - cols:
-                ax.set_xlabel("epoch" if x == "epoch" else "env steps per task")
+                ax.set_xlabel(X_LABELS[x])
         fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="outside lower center", ncol=4)
-        fig.suptitle(
-            f"{runs[0].algo}: per-task {ylabel}, mean ± standard error over {len(runs)} seed(s)"
-        )
+        shown = "mean ± standard error over seeds" if band else f"{first_seed(runs)}, no band"
+        title(fig, f"{name or runs[0].algo}: per-task {ylabel}, {shown}", runs)
         save(fig, out)
     return curves
 
 
-def reward_curves(runs, out: Path, x: str = "epoch") -> dict:
+def reward_curves(runs, out: Path, x: str = "epoch", name=None) -> dict:
     """`task_curves` of the evaluation and training returns (the appendix reward curves)."""
-    return task_curves(runs, out, ("eval_return", "train_return"), "episode return", x)
+    return task_curves(runs, out, ("eval_return", "train_return"), "episode return", x, name)
 
 
 # --- task-mean curves with a band over seeds ------------------------------------------------
 def task_mean_curves(runs, key: str, x: str = "epoch", reps: int = 2000) -> dict | None:
     """The mean over tasks of `key` at each epoch every run records it, then its mean over the
     seeds `runs` with a 95% bootstrap band (`camrl_jax.aggregate.mean_curve`): `epochs`, `x`,
-    `mean`, `low`, `high` (each `[E]`). Tasks with no value at a point (a training return with
-    no finished episode) are left out of that point's mean; None if nothing is recorded."""
-    runs = [load_run(r) for r in runs]
+    `mean`, `low`, `high` (each `[E]`) and `seeds` (how many; one seed's band is not drawn).
+    Tasks with no value at a point (a training return with no finished episode) are left out
+    of that point's mean; None if nothing is recorded."""
+    runs = as_runs(runs)
     epochs, xs, values = _stack(runs, key, x)
     with warnings.catch_warnings():  # a point where no task has a value stays NaN
         warnings.simplefilter("ignore", RuntimeWarning)
@@ -183,7 +184,8 @@ def task_mean_curves(runs, key: str, x: str = "epoch", reps: int = 2000) -> dict
     if not ok.any():
         return None
     mean, low, high = mean_curve(per_seed[:, ok], reps=reps)
-    return {"epochs": epochs[ok], "x": xs[ok], "mean": mean, "low": low, "high": high}
+    curve = {"epochs": epochs[ok], "x": xs[ok], "mean": mean, "low": low, "high": high}
+    return curve | {"seeds": len(runs)}
 
 
 def _curve_keys(run: Run) -> list[str]:
@@ -193,53 +195,59 @@ def _curve_keys(run: Run) -> list[str]:
 def _draw_curves(ax, curve: dict, label: str, color: str) -> None:
     marker = "." if len(curve["x"]) < 40 else None
     ax.plot(curve["x"], curve["mean"], color=color, marker=marker, label=label)
-    ax.fill_between(curve["x"], curve["low"], curve["high"], color=color, alpha=0.2)
+    if curve["seeds"] > 1:
+        ax.fill_between(curve["x"], curve["low"], curve["high"], color=color, alpha=0.2)
 
 
 def _decorate(ax, key: str, x: str) -> None:
     ax.set_title(f"{LABELS[key]}, mean over tasks")
-    ax.set_xlabel("epoch" if x == "epoch" else "env steps per task")
+    ax.set_xlabel(X_LABELS[x])
     ax.grid(alpha=0.3)
     if key.endswith("success"):
-        ax.set_ylim(-0.03, 1.03)
+        ax.set_ylim(*SUCCESS_YLIM)
     if x == "epoch":
         integer_x(ax)
 
 
-def summary_curves(runs, out: Path, x: str = "epoch", reps: int = 2000) -> dict:
+def summary_curves(runs, out: Path, x: str = "epoch", reps: int = 2000, name=None) -> dict:
     """`curves.png`: one panel per `_curve_keys` entry, its `task_mean_curves`. Returns them."""
-    runs = [load_run(r) for r in runs]
+    runs = as_runs(runs)
     curves = {k: c for k in _curve_keys(runs[0]) if (c := task_mean_curves(runs, k, x, reps))}
     with plt.rc_context(STYLE):
         fig, axes = plt.subplots(
             1, len(curves), figsize=(5 * len(curves), 4), squeeze=False, layout="constrained"
         )
         for ax, (key, curve) in zip(axes.flat, curves.items()):
-            _draw_curves(ax, curve, runs[0].algo, "C0")
+            _draw_curves(ax, curve, name or runs[0].algo, "C0")
             _decorate(ax, key, x)
-        fig.suptitle(
-            f"{runs[0].algo} on {len(runs[0].task_names)} tasks: mean over {len(runs)} seed(s), "
-            "95% bootstrap band over seeds"
+        shown = (
+            "mean over seeds, 95% bootstrap band over seeds"
+            if len(runs) > 1
+            else f"{first_seed(runs)}, no band"
         )
+        title(fig, f"{name or runs[0].algo} on {len(runs[0].task_names)} tasks: {shown}", runs)
         save(fig, out)
     return curves
 
 
 # --- a run or a seed group ------------------------------------------------------------------
-def make_figures(run_dirs: list[Path], out_dir: Path, x: str = "epoch") -> dict[str, Path]:
+def make_figures(
+    run_dirs: list[Path], out_dir: Path, x: str = "epoch", name: str | None = None
+) -> dict[str, Path]:
     """Every figure of `run_dirs` (seeds of one configuration, `check_same_settings`) into
-    `out_dir`; the CAMRL figures come from the first run and are skipped, with a printed note,
-    for other algorithms. Returns the PNG paths by name."""
-    runs = [load_run(r) for r in run_dirs]
+    `out_dir`, titled with `name` (a comparison's column; default the algorithm); the CAMRL
+    figures are skipped, with a printed note, for other algorithms. Returns the PNG paths."""
+    runs = as_runs(run_dirs)
     check_same_settings(runs)
-    out_dir = Path(out_dir)
-    paths = {name: out_dir / f"{name}.png" for name in ("curves", "rewards")}
-    summary_curves(runs, paths["curves"], x=x)
-    reward_curves(runs, paths["rewards"], x=x)
+    out_dir, name = Path(out_dir), name or runs[0].algo
+    paths = {figure: out_dir / f"{figure}.png" for figure in ("curves", "rewards")}
+    summary_curves(runs, paths["curves"], x=x, name=name)
+    reward_curves(runs, paths["rewards"], x=x, name=name)
     if has_success(runs[0]):
         paths["success"] = out_dir / "success.png"
-        task_curves(runs, paths["success"], ("eval_success", "train_success"), "success rate", x)
-    if diagnostic_curves(runs, out_dir / "diagnostics.png") is not None:
+        keys = ("eval_success", "train_success")
+        task_curves(runs, paths["success"], keys, "success rate", x, name)
+    if diagnostic_curves(runs, out_dir / "diagnostics.png", name) is not None:
         paths["diagnostics"] = out_dir / "diagnostics.png"
     first = runs[0]
     if not first.is_camrl:
@@ -249,12 +257,12 @@ def make_figures(run_dirs: list[Path], out_dir: Path, x: str = "epoch") -> dict[
         )
         return paths
     paths["transfer_rank"] = out_dir / "transfer_rank.png"
-    transfer_rank(first, paths["transfer_rank"])
+    transfer_rank(runs, paths["transfer_rank"], name=name)
     paths["i_mul"] = out_dir / "i_mul.png"
-    i_mul_curves(first, paths["i_mul"])
+    i_mul_curves(runs, paths["i_mul"], name=name)
     if any("positions" in r for r in first.records):
         paths["frank_wolfe"] = out_dir / "frank_wolfe.png"
-        frank_wolfe_convergence(first, paths["frank_wolfe"])
+        frank_wolfe_convergence(runs, paths["frank_wolfe"], name=name)
     else:
         print(f"{first.path}: no curriculum epoch; skipping the Frank-Wolfe figure")
     return paths
@@ -285,6 +293,10 @@ def comparison_figures(
     first = next(iter(groups.values()))[0]
     keys = _curve_keys(first)[:-1]  # the evaluation curves
     paths = {"comparison_curves": out / "comparison_curves.png"}
+    every_run = [run for runs in groups.values() for run in runs]
+    counts = sorted({len(runs) for runs in groups.values()})
+    per_column = "-".join(map(str, counts[:: max(len(counts) - 1, 1)]))
+    seeds = f"{per_column} seed{'s' if counts[-1] > 1 else ''} per column"
     with plt.rc_context(STYLE):
         fig, axes = plt.subplots(
             1, len(keys), figsize=(6 * len(keys), 4.5), squeeze=False, layout="constrained"
@@ -292,10 +304,16 @@ def comparison_figures(
         for ax, key in zip(axes.flat, keys):
             for k, (column, runs) in enumerate(groups.items()):
                 if (curve := task_mean_curves(runs, key, x, band_reps)) is not None:
-                    _draw_curves(ax, curve, column, f"C{k % 10}")
+                    label = f"{column} ({len(runs)} seed{'s' if len(runs) > 1 else ''})"
+                    _draw_curves(ax, curve, label, f"C{k % 10}")
             _decorate(ax, key, x)
         fig.legend(*axes.flat[0].get_legend_handles_labels(), loc="outside right center")
-        fig.suptitle("Mean over seeds with a 95% bootstrap band over seeds")
+        shown = "Mean over seeds with a 95% bootstrap band over seeds"
+        if counts == [1]:
+            shown = "One seed per column: its curve, no band"
+        elif counts[0] == 1:
+            shown += " (none for a column of one seed)"
+        title(fig, shown, every_run, seeds)
         save(fig, paths["comparison_curves"])
     finals = {column: load_runs(paths_) for column, paths_ in dirs.items()}
     score = score_metric("metaworld" if has_success(first) else None)
@@ -312,6 +330,10 @@ def comparison_figures(
         max_ticks=3,
         xlabel_y_coordinate=-0.25 if len(estimates) < 4 else -0.1,
     )
+    fig.canvas.draw()  # rliable's figure has no layout engine: the title goes above its axes
+    top = max(ax.get_tightbbox().transformed(fig.transFigure.inverted()).y1 for ax in fig.axes)
+    shown = f"Final {score}: aggregates over runs x tasks"
+    title(fig, shown, every_run, seeds, y=top + 0.03, va="bottom")
     paths["interval_estimates"] = save(fig, out / "interval_estimates.png", bbox_inches="tight")
     every = np.concatenate([s.ravel() for s in scores.values()])
     taus = (
@@ -330,6 +352,7 @@ def comparison_figures(
         ylabel=r"fraction of runs x tasks with score > τ",
     )
     ax.legend(loc="upper right")
+    title(fig, f"Performance profiles of the final {score}", every_run, seeds)
     paths["performance_profile"] = save(fig, out / "performance_profile.png")
     return paths
 

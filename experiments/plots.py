@@ -1,5 +1,8 @@
-"""What every figure module shares: the matplotlib style (Agg backend), loading a run directory
-(`Run`, `load_run`) and saving a figure."""
+"""What every figure module shares: the matplotlib style (Agg backend), loading run directories
+(`Run`, `load_run`, `as_runs`; `check_same_settings` that they are seeds of one configuration,
+else `FigureError`), the axis conventions (`x_values`, `X_LABELS`, `SUCCESS_YLIM`),
+the title every figure of runs carries (`title`: what is drawn, then the runs' budget and seeds,
+`budget`) and saving a figure."""
 
 from __future__ import annotations
 
@@ -13,6 +16,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.ticker import MaxNLocator
+
+from camrl_jax.config import config_differences
 
 STYLE = {
     "font.size": 11,
@@ -56,6 +61,81 @@ def load_run(run_dir: Path | Run) -> Run:
         raise ValueError(f"{run_dir / 'metrics.jsonl'} holds no epoch record")
     algo = config.get("config", {}).get("algo", "camrl" if "i_mul" in records[0] else "sac")
     return Run(run_dir, tuple(config["task_names"]), algo, config, records)
+
+
+class FigureError(ValueError):
+    """Runs that cannot be drawn together; the message names the runs and the fields."""
+
+
+def check_same_settings(runs: list[Run]) -> None:
+    """Raise `FigureError` unless every run has the first one's settings (seed and directory
+    aside), naming each differing field."""
+    first = runs[0].config.get("config", {})
+    for run in runs[1:]:
+        differ = config_differences(first, run.config.get("config", {}), ignore=("seed", "out"))
+        if differ:
+            shown = "; ".join(f"{name}: {a!r} against {b!r}" for name, a, b in differ)
+            raise FigureError(
+                f"{run.path} and {runs[0].path} are not seeds of one configuration: they "
+                f"differ in {shown}"
+            )
+        if run.task_names != runs[0].task_names:
+            raise FigureError(f"{run.path} has tasks {run.task_names}, {runs[0].path} has others")
+
+
+def as_runs(runs) -> list[Run]:
+    """A run (directory or `Run`) or a list of them -> `[Run]`."""
+    if isinstance(runs, (str, Path, Run)):
+        return [load_run(runs)]
+    return [load_run(r) for r in runs]
+
+
+# --- axes -----------------------------------------------------------------------------------
+SUCCESS_YLIM = (-0.03, 1.03)  # a success rate's whole range, whatever the curve reaches
+X_LABELS = {"epoch": "epoch", "env_steps": "env steps per task, prefill included"}
+
+
+def x_values(epochs, steps, x: str) -> np.ndarray:
+    """The x of recorded epochs (0-based `epoch` fields): `epoch + 1` (the epoch's number, 1 to
+    `epochs`) for `x="epoch"`, else the records' `env_steps` (per task, prefill included)."""
+    if x not in X_LABELS:
+        raise ValueError(f"x={x!r}: choose 'epoch' or 'env_steps'")
+    return np.asarray(epochs) + 1 if x == "epoch" else np.asarray(steps, float)
+
+
+# --- what every figure of runs says about them ----------------------------------------------
+def seeds_of(runs) -> list:
+    return [r.config.get("config", {}).get("seed", "?") for r in runs]
+
+
+def seed_count(runs) -> str:
+    """'1 seed (0)', '3 seeds (0, 1, 2)'."""
+    seeds = ", ".join(str(s) for s in seeds_of(runs))
+    return f"{len(runs)} seed{'s' if len(runs) > 1 else ''} ({seeds})"
+
+
+def first_seed(runs) -> str:
+    """What a figure drawn from the first of `runs` alone shows: 'seed 0', or with several
+    seeds 'seed 0 only (1 of 3 seeds)'."""
+    seed = seeds_of(runs)[0]
+    return f"seed {seed}" if len(runs) == 1 else f"seed {seed} only (1 of {len(runs)} seeds)"
+
+
+def budget(runs, seeds: str | None = None) -> str:
+    """'<tasks>, <E> epochs x <K> env steps per task (+ <P> prefill), <seeds>' from the first
+    run's `config.json` ('?' where it lacks a field); `seeds` defaults to `seed_count(runs)`."""
+    cfg = runs[0].config.get("config", {})
+    get = lambda name: cfg.get(name, "?")
+    return (
+        f"{get('tasks')}, {get('epochs')} epochs x {get('steps_per_epoch')} env steps per task "
+        f"(+ {get('prefill')} prefill), {seeds or seed_count(runs)}"
+    )
+
+
+def title(fig, text: str, runs, seeds: str | None = None, **options) -> None:
+    """`fig`'s title: `text`, then on a line of its own the runs' `budget`; `options` go to
+    `suptitle`."""
+    fig.suptitle(f"{text}\n{budget(runs, seeds)}", **options)
 
 
 def as_array(value) -> np.ndarray:

@@ -1,15 +1,22 @@
 """`make experiment`: train one run and write its directory (see README for the options).
 
 Every field of `camrl_jax.config.TrainConfig` is a flag (`--help` lists them with their
-defaults); `--out <run>` alone resumes a run with its stored configuration. Bad input (unknown
-task set or algorithm, invalid number, a missing optional simulator) prints one line naming the
-bad value and the valid choices (or how to install) and exits with code 2; a NaN/inf in training
-exits with code 1; a run stopped by SIGINT / SIGTERM saves a checkpoint, prints the command that
-resumes it and exits with 130 / 143.
+defaults); `--out <run>` alone resumes a run with its stored configuration. `--seeds n` runs a
+seed group, `<out>/seed<s>/` for seeds `seed .. seed+n-1` one after another, whose configuration
+and seed count `<out>/seed_group.json` holds: `--out <group>` alone resumes it (finished seeds
+are skipped, an interrupted one resumes, missing ones start). Bad input (unknown task set or
+algorithm, invalid number, a missing optional simulator) prints one line naming the bad value
+and the valid choices (or how to install) and exits with code 2; a NaN/inf in training exits
+with code 1; a run stopped by SIGINT / SIGTERM saves a checkpoint, prints the command that
+resumes it (a seed group's: the group's) and exits with 130 / 143.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import datetime as dt
+import json
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +28,14 @@ from camrl_jax.sharding import use_all_cpu_cores
 class RunOptions:
     """Options of `run.py` that are not part of a run's configuration."""
 
-    preset: str = "default"  # CAMRL preset (config.PRESETS): the camrl.* defaults
+    # CAMRL preset, the camrl.* defaults (config.PRESETS): default; paper (the defaults, and
+    # also --epochs 10000 and --seeds 5); the ablations no_mode_switch, amrl, a_inf, b_inf, c0,
+    # d0, lambda2_0, lambda3_0, lambda4_0; transfer (radius 1, kappa 2.5: README)
+    preset: str = "default"
     net: str = "paper"  # network preset (config.NETS): paper 128-64-32-16, metaworld 400-400-400
-    seeds: int = 1  # this many seeds one after another, each in <out>/seed<s>/ (paper: 5)
+    # this many seeds seed, seed+1, ... one after another, each in <out>/seed<s>/: a seed group,
+    # which --out <group> alone resumes (paper: 5)
+    seeds: int = 1
     resume: bool = False  # continue the newest resumable run of these tasks, algo and seed(s)
     figures: bool = True  # draw the run's figures
     cpu_acting_device: bool = False  # CPU only: one more host device for acting (slower on 2 cores)
@@ -43,6 +55,7 @@ def main(argv=None) -> int:
     from camrl_jax import distributed
     from camrl_jax.config import ConfigError
 
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
         args, cfg = parse_args(argv)
         launch = distributed.launch_options(args.coordinator, args.num_processes, args.process_id)
@@ -62,14 +75,22 @@ def main(argv=None) -> int:
     from camrl_jax.train import NonFiniteError, train
 
     try:
-        if args.resume and not cfg.out:
-            cfg = cfg.replace(out=str(latest_run(cfg, args.seeds)))
+        group = None
+        if args.resume and not cfg.out:  # as `--out <found>`: its stored settings the defaults
+            args, cfg = parse_args([*argv, "--out", str(latest_run(cfg, args.seeds))])
             print(f"--resume: resuming {cfg.out}, the newest resumable run of these settings")
         if args.resume and not Path(cfg.out).is_dir():
             raise ConfigError(f"--resume: there is no run directory {cfg.out} to resume")
         configs = seed_configs(cfg, args.seeds)
+        group = claim_seed_group(configs)
         run_dirs = []
         for cfg in configs:
+            if group is not None and finished(cfg):
+                print(f"{cfg.out}: finished ({cfg.epochs} epochs), skipped")
+                run_dirs.append(Path(cfg.out))
+                continue
+            if group is not None:
+                restart_if_unsaved(Path(cfg.out))
             run_dirs.append(train(cfg))
             print(f"run written to {run_dirs[-1]}")
     except (ConfigError, MissingDependencyError, CheckpointError, CheckpointMismatchError) as e:
@@ -79,19 +100,36 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except RunInterrupted as e:
-        print(interrupted_line(e, cfg.epochs), file=sys.stderr)
+        print(interrupted_line(e, cfg.epochs, group), file=sys.stderr)
         return e.exit_code
     if args.figures and distributed.is_main():
         for run_dir in run_dirs:  # each run's own, then the seeds' together in <out>/figures
             _figures([run_dir], run_dir / "figures")
-        if len(run_dirs) > 1:
-            _figures(run_dirs, run_dirs[0].parent / "figures")
+        if group is not None:
+            _figures(run_dirs, group / "figures")
     return 0
 
 
-def interrupted_line(e, epochs: int) -> str:
+def interrupted_line(e, epochs: int, group: Path | None = None) -> str:
     """The one line a run stopped by a signal prints: where it stopped, what was saved, and
-    the command that resumes it (`--out` alone: the run directory holds its configuration)."""
+    the command that resumes it (`--out` alone: the run directory holds its configuration; a
+    seed of a seed `group`: the group's, which resumes every seed)."""
+    if group is not None:
+        resume = (
+            "resume the group (finished seeds are skipped, this one resumes, the others start) "
+            f"with: make experiment OUT={group}"
+        )
+        if e.epoch is None:
+            return (
+                f"{e.signal_name}: stopped at once in {e.run_dir}, a seed of the group {group}, "
+                f"before its first checkpoint; {resume}"
+            )
+        saved = "saved a checkpoint" if e.saved else f"kept the checkpoint after epoch {e.epoch}"
+        stopped = f"stopped after epoch {e.epoch} of {epochs}" if e.saved else "stopped at once"
+        return (
+            f"{e.signal_name}: {stopped} and {saved} in {e.run_dir}, a seed of the group "
+            f"{group}; {resume}"
+        )
     resume = f"resume with: make experiment OUT={e.run_dir}"
     if e.saved:
         return (
@@ -110,8 +148,6 @@ def seed_configs(cfg, seeds: int) -> list:
     """`seeds` configs with seeds `cfg.seed, cfg.seed + 1, ...`, each in `<out>/seed<s>/` (default
     `<out>` = `runs/<tasks>-<algo>-<time>`); `cfg` unchanged if `seeds` is 1. The seeds run one
     after another: their environments are host-stepped processes."""
-    import datetime as dt
-
     from camrl_jax.config import ConfigError
 
     if not isinstance(seeds, int) or seeds < 1:
@@ -123,6 +159,88 @@ def seed_configs(cfg, seeds: int) -> list:
     return [
         cfg.replace(seed=cfg.seed + i, out=str(out / f"seed{cfg.seed + i}")) for i in range(seeds)
     ]
+
+
+def claim_seed_group(configs: list) -> Path | None:
+    """The seed group folder of `seed_configs`' `configs` (None for one seed), checked before
+    anything is written and its `SEED_GROUP_FILE` (the group's config and seed count) written:
+    refused if the settings are invalid, if it holds anything but a seed group, if its seeds ran
+    with other settings (naming the fields; `config.RESUMABLE_FIELDS` may change) or if fewer
+    seeds are asked for than it has. One seed whose OUT is a seed group is refused too."""
+    from camrl_jax import distributed
+    from camrl_jax.cli import SEED_GROUP_FILE, seed_group
+    from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, config_differences, validate
+    from camrl_jax.envs import TASK_SETS
+    from camrl_jax.logging import to_jsonable
+    from camrl_jax.run_dir import is_run_dir
+
+    first = configs[0]
+    if len(configs) == 1:
+        found = seed_group(first.out) if first.out else None
+        if found is not None:
+            raise ConfigError(
+                f"OUT '{first.out}' is a seed group of {found.seeds} seeds: resume it with "
+                f"--seeds {found.seeds} (SEEDS={found.seeds}) or alone, or one of its seeds as "
+                f"OUT={first.out}/seed<s>"
+            )
+        return None
+    folder = Path(first.out).parent
+    cfg = validate(first.replace(out=str(folder)), tuple(TASK_SETS))
+    found = seed_group(folder)
+    entries = sorted(p.name for p in folder.iterdir()) if folder.is_dir() else []
+    if entries and found is None:
+        shown = ", ".join(entries[:5]) + (f" and {len(entries) - 5} more" if entries[5:] else "")
+        raise ConfigError(
+            f"OUT '{folder}' holds files that are not a camrl_jax seed group ({shown}); give a "
+            "new or empty directory, or a seed group (nothing was written)"
+        )
+    if found is not None and any(is_run_dir(p) for p in folder.glob("seed*")):
+        if len(configs) < found.seeds:
+            raise ConfigError(
+                f"OUT '{folder}' is a seed group of {found.seeds} seeds; --seeds {len(configs)} "
+                f"would leave some out: give --seeds {found.seeds} or more (or none)"
+            )
+        differ = config_differences(found.config, cfg, RESUMABLE_FIELDS, type(cfg)())
+        if differ:
+            shown = "; ".join(f"{name}: group {a!r}, now {b!r}" for name, a, b in differ)
+            raise ConfigError(f"the seed group in '{folder}' ran with other settings: {shown}")
+    if distributed.is_main():
+        stored = {"project": "camrl_jax", "seeds": len(configs)}
+        stored["config"] = to_jsonable(dataclasses.asdict(cfg))
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            tmp = folder / f"{SEED_GROUP_FILE}.tmp"
+            tmp.write_text(json.dumps(stored, indent=1) + "\n", encoding="utf-8")
+            os.replace(tmp, folder / SEED_GROUP_FILE)
+        except OSError as e:
+            raise ConfigError(f"cannot write the seed group '{folder}': {e.strerror}") from None
+    return folder
+
+
+def finished(cfg) -> bool:
+    """Whether the run in `cfg.out` has trained its `cfg.epochs` epochs with `cfg`'s settings
+    (`config.RESUMABLE_FIELDS` aside): a resumed seed group skips it."""
+    from camrl_jax.cli import stored_run_config
+    from camrl_jax.config import RESUMABLE_FIELDS, config_differences
+    from camrl_jax.run_dir import latest_epoch
+
+    if latest_epoch(Path(cfg.out)) != cfg.epochs:
+        return False
+    stored = stored_run_config(cfg.out)
+    return stored is not None and not config_differences(stored, cfg, RESUMABLE_FIELDS)
+
+
+def restart_if_unsaved(run_dir: Path) -> None:
+    """A seed of a resumed group stopped before its first checkpoint (less than an epoch: a
+    run directory without a checkpoint is never written over) moves aside, to
+    `seed<s>.interrupted-<time>/`, and starts again."""
+    from camrl_jax.run_dir import has_checkpoint
+
+    if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        aside = run_dir.with_name(f"{run_dir.name}.interrupted-{stamp}")
+        run_dir.rename(aside)
+        print(f"{run_dir}: stopped before its first checkpoint; moved to {aside}, started again")
 
 
 def latest_run(cfg, seeds: int) -> Path:

@@ -22,7 +22,8 @@ resumed from its last checkpoint (every `CKPT_EVERY` epochs); one interrupted be
 checkpoint is moved aside to `<dir>.interrupted-<time>/` and started again. `<out>/study.md`
 holds the tables of SPEC section 12 (rliable's aggregates with 95% CIs, the probability of
 improvement and the paired per-seed differences against `sac`) and the answers to the study's
-three questions (`findings`); the figures go to `<out>/figures/`.
+three questions (`findings`); the figures go to `<out>/figures/`. `--from-json
+<out>/study-scores.json` rebuilds every `study.*` file from the score matrices alone (no runs).
 """
 
 from __future__ import annotations
@@ -36,7 +37,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare import _figures, place_run, plan_dirs, run_plan
-from tables import TableError, load_runs, score_metric, suite_of, write_tables
+from report import command_line
+from tables import (
+    TableError,
+    load_runs,
+    rebuild_from_json,
+    score_metric,
+    suite_of,
+    write_tables,
+)
 
 from camrl_jax.aggregate import BOOTSTRAP_REPS, paired_difference
 
@@ -71,6 +80,7 @@ class StudyOptions:
     seeds: int = 5  # paired seeds seed..seed+n-1 of every arm
     bootstrap_reps: int = BOOTSTRAP_REPS  # bootstrap replications of every confidence interval
     figures: bool = True  # draw the figures
+    from_json: str = ""  # rebuild study.* from this study-scores.json alone (nothing is run)
 
 
 def parse_study_args(argv=None):
@@ -166,14 +176,28 @@ def run_time(run_dirs) -> float:
     return total
 
 
+def rebuild_study(path: Path, command: str | None = None) -> str:
+    """Every `study.*` file rebuilt from `path` (a `study-scores.json`) alone: the tables, the
+    findings and the cost it recorded; returns the text of `study.md`."""
+    text, runs, document = rebuild_from_json(path, command)
+    score, reps = document.get("score", "success"), document.get("bootstrap_reps", BOOTSTRAP_REPS)
+    cost = (document.get("extra") or {}).get("cost", "Cost: not recorded.")
+    text = "\n\n".join([text, findings(runs, score, reps), cost])
+    (Path(path).parent / "study.md").write_text(text + "\n", encoding="utf-8")
+    return text
+
+
 def _main(argv=None) -> int:
     from camrl_jax.config import ConfigError
 
     try:
         args, base = parse_study_args(argv)
+        if args.from_json:
+            print(rebuild_study(Path(args.from_json), command_line(__file__, argv)))
+            return 0
         out = Path(base.out or f"runs/study-{base.tasks.replace(',', '+')}")
         runs = plan(args, base, out)
-    except ConfigError as e:
+    except (ConfigError, TableError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     began = time.perf_counter()
@@ -190,13 +214,23 @@ def _main(argv=None) -> int:
     names = next(iter(loaded.values())).task_names
     suite = suite_of(names)
     out.mkdir(parents=True, exist_ok=True)
-    text = write_tables(
-        out, "study", "Study", loaded, suite, BASELINE, args.bootstrap_reps, run_dirs=dirs
-    )
     minutes = run_time(p for paths in dirs.values() for p in paths) / 60
     cost = (
         f"Cost: {minutes:.1f} minutes of training in all {len(runs)} runs (their recorded wall "
         f"time, summed over resumes); this invocation ran {elapsed / 60:.1f} minutes."
+    )
+    command = command_line(__file__, argv)
+    text = write_tables(
+        out,
+        "study",
+        "Study",
+        loaded,
+        suite,
+        BASELINE,
+        args.bootstrap_reps,
+        dirs,
+        command,
+        extra={"cost": cost},
     )
     text = "\n\n".join([text, findings(loaded, score_metric(suite), args.bootstrap_reps), cost])
     (out / "study.md").write_text(text + "\n", encoding="utf-8")

@@ -12,24 +12,37 @@ matrix (SPEC section 12; `camrl_jax.aggregate`): IQM, mean, median and optimalit
 stratified-bootstrap CIs and, against a baseline, the probability of improvement and the paired
 per-seed differences. Files: `<stem>.md` (all of it), `<stem>.csv` (the per-task tables),
 `<stem>.tex`, `<stem>-aggregates.csv` and the score matrices `<stem>-scores.json` / `.csv`.
-Every caption states the budget, the seeds and the evaluation episodes. The command line
-rebuilds both from an existing compare directory.
+Every caption states the budget, the seeds and the evaluation episodes; the Markdown and the
+JSON record the command, commit and date that made them. The command line rebuilds both from
+an existing compare directory, or (`--from-json`) every file of a table set from its
+`<stem>-scores.json` alone (no run directories needed).
+
+    python experiments/tables.py --from-json runs/compare-mt10-20250101-120000/compare-scores.json
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import io
 import json
 import re
 import sys
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from report import (
+    SETTINGS,
+    Runs,
+    TableError,
+    command_line,
+    made_by,
+    protocol_text,
+    provenance_text,
+    read_scores,
+    runs_from_scores,
+    write_scores,
+)
 
 from camrl_jax.aggregate import (
     BOOTSTRAP_REPS,
@@ -55,22 +68,7 @@ SUCCESS_SUITES = ("metaworld", "minigrid")
 ABLATION_PREFIX = "camrl-"
 """A preset's runs live in `<out>/camrl-<preset>/seed<s>/`."""
 
-
-class TableError(ValueError):
-    """A compare directory cannot be tabulated; the message names the directory or file."""
-
-
-class Runs(NamedTuple):
-    """The final evaluations of one column's runs: `returns` and `success` are `[S, T]`, row
-    `i` from seed `seeds[i]`."""
-
-    task_names: list[str]
-    returns: np.ndarray
-    success: np.ndarray
-    config: dict  # config.json of the first run
-    notes: list[str]  # runs that are unfinished or were skipped
-    seeds: list[int]
-    eval_episodes: list[int | None]  # episodes per task of each run's final evaluation
+TITLES = {"compare": "Comparison", "ablation": "CAMRL ablation presets", "study": "Study"}
 
 
 def final_eval(run_dir: Path) -> dict:
@@ -138,11 +136,14 @@ def load_runs(run_dirs, required: bool = True) -> Runs:
         success = record.get("eval_success")
         success = [np.nan] * len(names) if success is None else success
         seed = settings.get("seed", int(run_dir.name[4:]) if run_dir.name[4:].isdigit() else 0)
-        rows.append((record["eval_return"], success, seed, record.get("eval_episodes")))
+        rows.append((record["eval_return"], success, seed, *map(record.get, COUNTS)))
     if not rows:
         raise TableError(f"no evaluated runs in {', '.join(map(str, run_dirs))}")
     returns, success = (np.array([r[i] for r in rows], float) for i in (0, 1))
-    return Runs(names, returns, success, config, notes, [r[2] for r in rows], [r[3] for r in rows])
+    return Runs(names, returns, success, config, notes, *([r[i] for r in rows] for i in (2, 3, 4)))
+
+
+COUNTS = ("eval_episodes", "env_steps")  # what `Runs` keeps of each run's last evaluation
 
 
 def suite_of(task_names) -> str | None:
@@ -154,28 +155,6 @@ def suite_of(task_names) -> str | None:
 def score_metric(suite: str | None) -> str:
     """The score of the aggregates: the success rate where the suite has one, else the return."""
     return "success" if suite in SUCCESS_SUITES else "return"
-
-
-def protocol_text(config: dict, seeds: int, eval_episodes) -> str:
-    """The caption sentence every table carries (SPEC section 12): budget in env steps per
-    task, seeds, evaluation episodes; with fewer than 3 seeds, that no difference can be
-    claimed. `config` is a run's `config.json` "config"; `eval_episodes` the episodes of the
-    final evaluations (one value, or several if the runs differ)."""
-    epochs, steps, prefill = (config.get(k) for k in ("epochs", "steps_per_epoch", "prefill"))
-    if isinstance(epochs, int) and isinstance(steps, int):
-        after = f", after {prefill:,} random prefill steps" if prefill else ""
-        budget = f"{epochs * steps:,} env steps per task ({epochs} epochs x {steps}{after})"
-    else:
-        budget = "an unknown number of env steps per task"
-    shown = sorted({e for e in eval_episodes if e is not None})
-    episodes = "episodes not recorded"
-    if shown:
-        span = f"{shown[0]}" if len(shown) == 1 else f"{shown[0]}-{shown[-1]}"
-        episodes = f"{span} deterministic episodes per task"
-    text = f"Budget: {budget}; {seeds} seed(s); final evaluation: {episodes}."
-    if seeds < 3:
-        text += " With fewer than 3 seeds no claim of a difference is possible."
-    return text
 
 
 def build_tables(task_names, results: dict, suite: str | None = None, note: str = "") -> list:
@@ -238,37 +217,6 @@ def compare_runs(
     return compare_columns(values, seeds, score_metric(suite), baseline, reps)
 
 
-def score_matrices(runs: dict, run_dirs: dict | None = None) -> dict:
-    """The `runs x tasks` matrices the tables used, as JSON: per column its seeds, run
-    directories (if given), evaluation episodes, and the `return` and `success` matrices."""
-    first = next(iter(runs.values()))
-    return {
-        "tasks": list(first.task_names),
-        "columns": {
-            column: {
-                "seeds": list(r.seeds),
-                **({"run_dirs": [str(d) for d in run_dirs[column]]} if run_dirs else {}),
-                "eval_episodes": list(r.eval_episodes),
-                "return": np.asarray(r.returns).tolist(),
-                "success": np.asarray(r.success).tolist(),
-            }
-            for column, r in runs.items()
-        },
-    }
-
-
-def score_csv(runs: dict) -> str:
-    """The score matrices as long CSV: `column,seed,task,return,success`."""
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["column", "seed", "task", "return", "success"])
-    for column, r in runs.items():
-        for i, seed in enumerate(r.seeds):
-            for t, task in enumerate(r.task_names):
-                writer.writerow([column, seed, task, repr(r.returns[i, t]), repr(r.success[i, t])])
-    return out.getvalue()
-
-
 # --- writing -----------------------------------------------------------------------------------
 def write_tables(
     out: Path,
@@ -279,40 +227,72 @@ def write_tables(
     baseline: str = "",
     reps: int = BOOTSTRAP_REPS,
     run_dirs: dict | None = None,
+    command: str | None = None,
+    source: dict | None = None,
+    extra: dict | None = None,
 ) -> str:
     """Every file of one table set (see the module docstring) for `runs[column] = Runs`;
-    returns the Markdown text."""
-    out = Path(out)
-    first = next(iter(runs.values()))
-    names = first.task_names
+    returns the Markdown text. `command`, `source`: see `report.made_by`; `extra`: the scores
+    JSON's "extra" field (what a caller adds, e.g. a study's cost)."""
+    out, first = Path(out), next(iter(runs.values()))
+    names, settings = first.task_names, first.config.get("config", {})
     seeds = min(len(r.seeds) for r in runs.values())
     episodes = [e for r in runs.values() for e in r.eval_episodes]
-    note = protocol_text(first.config.get("config", {}), seeds, episodes)
-    results = {c: (r.returns, r.success) for c, r in runs.items()}
-    tables = build_tables(names, results, suite, note)
-    comparison = compare_runs(runs, suite or suite_of(names), baseline, reps)
+    note = protocol_text(settings, seeds, episodes, {c: r.env_steps for c, r in runs.items()})
+    tables = build_tables(names, {c: (r.returns, r.success) for c, r in runs.items()}, suite, note)
+    suite = suite or suite_of(names)
+    comparison = compare_runs(runs, suite, baseline, reps)
     sizes = [len(r.seeds) for r in runs.values()]
     caption = comparison_caption(comparison, sizes, len(names), note)
     header, rows = comparison_cells(comparison)
-    markdown = [
+    made = made_by(command, source)
+    made_line = provenance_text(made, f"{stem}-scores.json", bool(run_dirs))
+    heading = f"{title}: {settings['tasks']}" if settings.get("tasks") else title
+    aggregates = [
         f"## Aggregates ({comparison.score})",
         "",
         text_table_markdown(header, rows, caption),
     ]
-    tasks = first.config.get("config", {}).get("tasks")
-    title = f"{title}: {tasks}" if tasks else title
-    text = "\n".join([f"# {title}", "", *(t.to_markdown() for t in tables), *markdown])
+    text = "\n".join(
+        [f"# {heading}", "", made_line, "", *(t.to_markdown() for t in tables), *aggregates]
+    )
     (out / f"{stem}.md").write_text(text, encoding="utf-8")
     (out / f"{stem}.csv").write_text(tables_to_csv(tables), encoding="utf-8")
     (out / f"{stem}-aggregates.csv").write_text(comparison_csv(comparison), encoding="utf-8")
-    matrices = {"score": comparison.score, **score_matrices(runs, run_dirs)}
-    (out / f"{stem}-scores.json").write_text(json.dumps(matrices, indent=1), encoding="utf-8")
-    (out / f"{stem}-scores.csv").write_text(score_csv(runs), encoding="utf-8")
-    latex = [f"% {title}; written by experiments/tables.py, needs \\usepackage{{booktabs}}"]
+    fields = dict(stem=stem, title=title, score=comparison.score, suite=suite, baseline=baseline)
+    fields |= dict(bootstrap_reps=reps, settings={k: settings.get(k) for k in SETTINGS})
+    write_scores(out, stem, runs, run_dirs, {**fields, "provenance": made, "extra": extra or {}})
+    latex = [f"% {heading}; written by experiments/tables.py, needs \\usepackage{{booktabs}}"]
+    latex.append(f"% {made_line}")
     latex += [t.to_latex(label=f"tab:{stem}-{t.name}") for t in tables]
     latex.append(text_table_latex(header, rows, caption, f"tab:{stem}-aggregates"))
     (out / f"{stem}.tex").write_text("\n".join(latex), encoding="utf-8")
     return text
+
+
+def rebuild_from_json(path: Path, command: str | None = None) -> tuple[str, dict, dict]:
+    """Every file of the table set of `path` (a `<stem>-scores.json`) rebuilt from it alone, in
+    its folder, with its own baseline and replications: `(Markdown, {column: Runs}, the JSON)`."""
+    path = Path(path)
+    doc = read_scores(path)
+    stem = doc.get("stem") or path.name.removesuffix("-scores.json")
+    dirs = {c: v["run_dirs"] for c, v in doc["columns"].items() if "run_dirs" in v}
+    source = doc.get("provenance") or {}
+    runs = runs_from_scores(doc)
+    text = write_tables(
+        path.parent,
+        stem,
+        doc.get("title") or TITLES.get(stem, stem),
+        runs,
+        doc.get("suite"),
+        doc.get("baseline") or "",
+        doc.get("bootstrap_reps") or BOOTSTRAP_REPS,
+        dirs if len(dirs) == len(runs) else None,
+        command,
+        source.get("made_from", source) or None,
+        doc.get("extra"),
+    )
+    return text, runs, doc
 
 
 def algorithm_table(out, runs: dict, suite=None, baseline="", reps=BOOTSTRAP_REPS, **kw) -> str:
@@ -328,10 +308,11 @@ def ablation_table(out, runs: dict, suite=None, baseline="", reps=BOOTSTRAP_REPS
     )
 
 
-def rebuild(out: Path, baseline: str = "", reps: int = BOOTSTRAP_REPS) -> str:
+def rebuild(out: Path, baseline: str = "", reps: int = BOOTSTRAP_REPS, argv=None) -> str:
     """Rebuild the tables of the compare directory `out` from its runs; returns the Markdown.
     Notes on unfinished or skipped runs go to stderr. `baseline` (a column of the algorithm
-    table) adds the comparisons against it; the ablation table's baseline is `default`."""
+    table) adds the comparisons against it; the ablation table's baseline is `default`.
+    `argv`: the command line's arguments, recorded in the reports (`command_line`)."""
     out = Path(out)
     if not out.is_dir():
         raise TableError(f"no compare directory {str(out)!r}")
@@ -352,13 +333,13 @@ def rebuild(out: Path, baseline: str = "", reps: int = BOOTSTRAP_REPS) -> str:
     presets = {
         k[len(ABLATION_PREFIX) :]: r for k, r in runs.items() if k.startswith(ABLATION_PREFIX)
     }
-    texts = []
+    texts, command = [], command_line(__file__, argv)
     if algos:
-        texts.append(algorithm_table(out, algos, suite, baseline, reps))
+        texts.append(algorithm_table(out, algos, suite, baseline, reps, command=command))
     if presets:
         presets = _preset_order(presets)
         base = "default" if "default" in presets and len(presets) > 1 else ""
-        texts.append(ablation_table(out, presets, suite, base, reps))
+        texts.append(ablation_table(out, presets, suite, base, reps, command=command))
     return "\n".join(texts)
 
 
@@ -380,7 +361,9 @@ class _OneLineParser(argparse.ArgumentParser):
 
 def main(argv=None) -> int:
     p = _OneLineParser(description=__doc__.splitlines()[0])
-    p.add_argument("out", help="a compare directory (<out>/<algo>/seed<s>/, <out>/camrl-<p>/...)")
+    p.add_argument(
+        "out", nargs="?", help="a compare directory (<out>/<algo>/seed<s>/, <out>/camrl-<p>/...)"
+    )
     p.add_argument("--baseline", default="", help="compare every algorithm against this one")
     p.add_argument(
         "--bootstrap-reps",
@@ -388,13 +371,26 @@ def main(argv=None) -> int:
         default=BOOTSTRAP_REPS,
         help=f"bootstrap replications of every CI (default {BOOTSTRAP_REPS})",
     )
+    p.add_argument(
+        "--from-json",
+        default="",
+        help="rebuild every file of a table set from its <stem>-scores.json alone (its own "
+        "baseline and replications)",
+    )
     args = p.parse_args(argv)
     try:
-        print(rebuild(Path(args.out), args.baseline, args.bootstrap_reps))
+        if bool(args.out) == bool(args.from_json):
+            raise TableError("give a compare directory or --from-json <stem>-scores.json")
+        if args.from_json and read_scores(args.from_json).get("stem") == "study":
+            raise TableError(f"{args.from_json} is a study's: experiments/study.py --from-json")
+        if args.from_json:
+            print(rebuild_from_json(Path(args.from_json), command_line(__file__, argv))[0])
+        else:
+            print(rebuild(Path(args.out), args.baseline, args.bootstrap_reps, argv))
     except TableError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"tables written to {args.out}")
+    print(f"tables written to {args.out or Path(args.from_json).parent}")
     return 0
 
 

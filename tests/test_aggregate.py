@@ -183,3 +183,17 @@ def test_compare_columns_pairs_the_seeds_both_columns_have():
     assert set(c.estimates["a"]) == {"IQM", "mean", "median", "optimality gap"}
     returns = compare_columns({"a": a, "b": b}, {"a": [0, 1, 2], "b": [2, 1]}, "return", reps=50)
     assert "optimality gap" not in returns.estimates["a"] and returns.paired == {}
+
+
+def test_each_columns_interval_depends_on_its_own_scores_and_the_seed_only():
+    # one bootstrap stream shared over the columns gave two identical matrices different CIs
+    x, other = scores_5x10(), np.random.default_rng(3).uniform(size=(4, 10))
+    both = interval_estimates({"a": x, "b": x.copy()}, reps=200, seed=5)
+    assert both["a"] == both["b"]
+    alone = interval_estimates({"a": x}, reps=200, seed=5)["a"]
+    assert interval_estimates({"z": other, "a": x}, reps=200, seed=5)["a"] == alone
+    profiles = performance_profiles({"z": other, "a": x}, [0.25, 0.5], reps=100, seed=5)
+    assert profiles["a"] == performance_profiles({"a": x}, [0.25, 0.5], reps=100, seed=5)["a"]
+    y = np.random.default_rng(4).uniform(size=(5, 10))
+    p = probability_of_improvement({"a": x, "b": x.copy(), "y": y}, "y", reps=100, seed=5)
+    assert p["a"] == p["b"]

@@ -104,8 +104,7 @@ def test_keep_retention_and_latest_step(tmp_path):
         with pytest.raises(CheckpointError, match="steps must increase"):
             ckpt.save(30, make_arrays(), {})
     folder = tmp_path / "checkpoints"
-    assert sorted(p.name for p in folder.iterdir() if p.name != ".trash") == ["20", "30"]
-    assert not any((folder / ".trash").iterdir())
+    assert sorted(p.name for p in folder.iterdir()) == ["20", "30"]  # no (empty) .trash left
     with Checkpointer(tmp_path, keep=2) as ckpt:
         assert ckpt.latest_step() == 30
         restored, host = ckpt.restore(20, make_arrays())

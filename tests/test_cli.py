@@ -167,6 +167,9 @@ def test_help_lists_every_flag_with_its_default():
         assert flag in proc.stdout
     after = proc.stdout.split("--sac.hidden", 1)[1].split("--sac.lr", 1)[0]
     assert "(default: 128 64 32 16)" in " ".join(after.split())
+    text = " ".join(proc.stdout.replace("│", " ").split())
+    for words in ("lambda4_0", "--epochs 10000 and --seeds 5", "seeds networks, sampling"):
+        assert words in text  # --preset's choices, what paper sets; --seed's description
 
 
 def test_resume_finds_the_newest_resumable_run(tmp_path, monkeypatch):
@@ -270,3 +273,33 @@ def test_a_missing_optional_dependency_is_one_line_with_exit_code_2(capsys, tmp_
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert "atari10" in err[0] and "pip install -e '.[atari]'" in err[0]
+
+
+@pytest.mark.parametrize(
+    "target, variable, takes",
+    [
+        ("study", "ALGO=sac", "TASKS"),
+        ("compare", "ALGO=sac", "ALGOS"),
+        ("experiment", "ALGOS=x", "ALGO"),
+    ],
+)
+def test_make_refuses_a_variable_its_target_does_not_take(target, variable, takes):
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
+    proc = subprocess.run(
+        ["make", "--no-print-directory", "-n", target, variable, "PRESET=transfer"],
+        cwd=ROOT, env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    name = variable.split("=")[0]
+    assert proc.returncode != 0 and proc.stdout == "", proc.stdout
+    [line] = proc.stderr.strip().splitlines()
+    assert f"make {target} does not take {name}" in line
+    taken = line.split("it takes ")[1].split(" (")[0].split()
+    assert takes in taken and name not in taken
+
+
+def test_make_help_states_the_defaults_and_each_targets_variables():
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MFLAGS", "MAKELEVEL")}
+    shown = subprocess.run(["make", "--no-print-directory", "help"], cwd=ROOT, env=env,
+                           capture_output=True, text=True).stdout  # fmt: skip
+    assert "CKPT_EVERY=(0; checkpoint every n epochs" in shown and "DEVICES=(0;" in shown
+    assert "study: ARGS ENVS EPOCHS" in shown

@@ -23,6 +23,7 @@ from camrl_jax.camrl.ranking import hard_rank  # noqa: E402
 
 NAMES = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3")
 CURRICULUM = (3, 5, 6)  # epochs in curriculum mode; warm-up is 2 epochs
+STEPS, PREFILL = 4, 2  # env steps per task per epoch, and before the first
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -50,7 +51,7 @@ def camrl_record(rng, epoch: int, num: int, evaluate: bool) -> dict:
         "mutual_eval_steps": 36,
         "performance": _nullable(perf),
         "transfer": transfer.tolist(),
-        "env_steps": 4 * (epoch + 1),
+        "env_steps": PREFILL + STEPS * (epoch + 1),  # as the trainer counts: prefill included
     }
     if epoch in CURRICULUM:
         order = rng.permutation(num).tolist()
@@ -69,15 +70,19 @@ def camrl_record(rng, epoch: int, num: int, evaluate: bool) -> dict:
         ]
     if evaluate:
         record["eval_return"] = rng.normal(-10, 3, num).tolist()
-        record["eval_success"] = [0.0] * num
+        record["eval_success"] = [0.04 * (t % 2) for t in range(num)]  # at most 4%
     return record
 
 
-def write_run(path: Path, seed: int, algo: str = "camrl", epochs: int = 8, names=NAMES) -> Path:
-    """A run directory with `config.json` and `metrics.jsonl`; evaluation every 2nd epoch."""
+def write_run(
+    path: Path, seed: int, algo: str = "camrl", epochs: int = 8, names=NAMES, diagnostics=False
+) -> Path:
+    """A run directory with `config.json` and `metrics.jsonl`; evaluation every 2nd epoch;
+    with `diagnostics`, the actors' squared norms every epoch."""
     rng = np.random.default_rng(seed)
     path.mkdir(parents=True)
-    settings = {"tasks": "mt10", "algo": algo, "seed": seed, "camrl": {"warmup_epochs": 2}}
+    settings = {"tasks": "mt10", "algo": algo, "seed": seed, "epochs": epochs}
+    settings |= {"steps_per_epoch": STEPS, "prefill": PREFILL, "camrl": {"warmup_epochs": 2}}
     config = {"config": settings}
     (path / "config.json").write_text(json.dumps({**config, "task_names": list(names)}))
     lines = []
@@ -93,6 +98,8 @@ def write_run(path: Path, seed: int, algo: str = "camrl", epochs: int = 8, names
                 "eval_success",
             )
             record = {k: v for k, v in record.items() if k in keep} | {"mode": "parallel"}
+        if diagnostics:
+            record["actor_sq_norm"] = rng.uniform(1, 2, len(names)).tolist()
         lines.append(json.dumps(record))
     (path / "metrics.jsonl").write_text("\n".join(lines) + "\n")
     return path
@@ -122,6 +129,25 @@ def undrawn(monkeypatch):
 
     monkeypatch.setattr(figures, "save", close)
     monkeypatch.setattr(camrl_figures, "save", close)
+
+
+@pytest.fixture
+def drawn(monkeypatch):
+    """As `undrawn`, keeping each figure built: `{file name without .png: Figure}`."""
+    kept = {}
+
+    def keep(fig, out, **options):
+        kept[Path(out).stem] = fig
+        camrl_figures.plt.close(fig)
+        return Path(out)
+
+    monkeypatch.setattr(figures, "save", keep)
+    monkeypatch.setattr(camrl_figures, "save", keep)
+    return kept
+
+
+def suptitle(fig) -> str:
+    return fig.get_suptitle()
 
 
 def test_several_seeds_are_drawn_into_a_directory_of_their_own(seeds, tmp_path, capsys):
@@ -158,7 +184,7 @@ def test_reward_curves_are_mean_and_standard_error_over_seeds(seeds, tmp_path, u
         np.testing.assert_allclose(mean, v.mean())
         np.testing.assert_allclose(se, v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0)
     steps = figures.reward_curves(seeds, tmp_path / "s.png", x="env_steps")
-    np.testing.assert_array_equal(steps["eval_return"]["x"], [8, 16, 24, 32])
+    np.testing.assert_array_equal(steps["eval_return"]["x"], [10, 18, 26, 34])
 
 
 def test_reward_curves_refuse_runs_of_different_tasks(tmp_path):
@@ -302,3 +328,95 @@ def test_comparison_figures(tmp_path):
 def test_soft_rank_is_the_paper_figure_command(tmp_path, capsys):
     assert figures.main(["--soft-rank", "--out", str(tmp_path / "paper")]) == 0
     assert (tmp_path / "paper" / "soft_rank.png").read_bytes()[:8] == PNG
+
+
+# --- issue 26: what each figure says it shows ----------------------------------------------
+BUDGET = "mt10, 8 epochs x 4 env steps per task (+ 2 prefill)"
+
+
+def test_a_seed_groups_camrl_figures_draw_every_seed_or_name_the_one(seeds, tmp_path, drawn):
+    """I_mul: the mean over seeds and each seed faint; B - I / PR and Frank-Wolfe (one seed's
+    matrices and positions) say which seed they show."""
+    figures.make_figures(seeds, tmp_path / "figs")
+    (ax,) = drawn["i_mul"].axes
+    faint = [line for line in ax.lines if line.get_alpha() == 0.3]
+    assert len(faint) == 3 * 4 and len(ax.lines) == 3 * 4 + 4 + 1  # + the means, the warm-up
+    mean = np.mean([[r["i_mul"] for r in records(s)] for s in seeds], axis=0)
+    np.testing.assert_allclose(ax.lines[-1].get_ydata(), mean)
+    for name in ("transfer_rank", "frank_wolfe"):
+        assert "seed 0 only (1 of 3 seeds)" in suptitle(drawn[name])
+    assert "mean of 3 seeds" in suptitle(drawn["i_mul"])
+    drawn.clear()
+    figures.make_figures(seeds[:1], tmp_path / "one")
+    assert len(drawn["i_mul"].axes[0].lines) == 4 + 1
+    for name in ("transfer_rank", "frank_wolfe", "i_mul"):
+        assert "seed 0" in suptitle(drawn[name]) and "of 3" not in suptitle(drawn[name])
+
+
+def test_success_rate_axes_are_zero_to_one_and_return_axes_free(seeds, tmp_path, drawn):
+    figures.make_figures(seeds[:1], tmp_path / "figs")  # success rates reach 0.04 at most
+    panels = [ax for ax in drawn["success"].axes if ax.get_visible()]
+    assert len(panels) == len(NAMES)
+
+    def whole_range(ax) -> bool:
+        low, high = ax.get_ylim()
+        return -0.05 <= low <= 0 and 1 <= high <= 1.05
+
+    for ax in panels:
+        assert whole_range(ax)
+        assert max(max(line.get_ydata()) for line in ax.lines) <= 0.04
+    assert whole_range(drawn["curves"].axes[0])  # the task-mean evaluation success
+    assert not any(whole_range(ax) for ax in drawn["rewards"].axes)
+
+
+def test_a_columns_figures_are_titled_with_its_name(tmp_path, drawn):
+    runs = [write_run(tmp_path / f"seed{s}", s, diagnostics=True) for s in range(2)]
+    paths = figures.make_figures(runs, tmp_path / "figs", name="camrl-transfer")
+    assert set(drawn) == set(paths) and "diagnostics" in drawn
+    for fig in drawn.values():
+        assert suptitle(fig).startswith("camrl-transfer")
+    drawn.clear()
+    figures.make_figures(runs, tmp_path / "default")
+    assert suptitle(drawn["diagnostics"]).startswith("camrl: network diagnostics")
+
+
+def test_one_seed_draws_no_band_and_promises_none(seeds, tmp_path, drawn):
+    figures.make_figures(seeds[:1], tmp_path / "one")
+    for name in ("curves", "rewards", "success"):
+        fig = drawn[name]
+        assert all(len(ax.collections) == 0 for ax in fig.axes), name  # no band
+        assert "no band" in suptitle(fig) and "standard error" not in suptitle(fig)
+        assert "bootstrap" not in suptitle(fig)
+        labels = [t.get_text() for legend in fig.legends for t in legend.get_texts()]
+        assert not any("SE" in label or "mean" in label for label in labels)
+    drawn.clear()
+    figures.make_figures(seeds, tmp_path / "three")
+    for name in ("curves", "rewards", "success"):
+        assert any(len(ax.collections) for ax in drawn[name].axes)
+        assert "no band" not in suptitle(drawn[name])
+
+
+def test_every_figure_states_budget_and_seeds_and_counts_epochs_from_one(seeds, tmp_path, drawn):
+    figures.make_figures(seeds, tmp_path / "figs")
+    assert set(drawn) == {"curves", "rewards", "success", "transfer_rank", "i_mul", "frank_wolfe"}
+    for fig in drawn.values():
+        assert suptitle(fig).splitlines()[-1] == f"{BUDGET}, 3 seeds (0, 1, 2)"
+    ax = drawn["curves"].axes[1]  # evaluation return, recorded after epochs 1, 3, 5, 7 (0-based)
+    np.testing.assert_array_equal(ax.lines[0].get_xdata(), [2, 4, 6, 8])
+    assert ax.get_xlabel() == "epoch"
+    np.testing.assert_array_equal(drawn["i_mul"].axes[0].lines[-1].get_xdata(), range(1, 9))
+    assert "epoch 8," in suptitle(drawn["transfer_rank"])  # the last of 8 epochs
+    assert drawn["frank_wolfe"].axes[0].get_title().startswith("epoch 4,")  # record epoch 3
+    drawn.clear()
+    figures.make_figures(seeds[:1], tmp_path / "steps", x="env_steps")
+    ax = drawn["rewards"].axes[0]
+    np.testing.assert_array_equal(ax.lines[0].get_xdata(), [10, 18, 26, 34])  # prefill 2 + 4 e
+    assert drawn["curves"].axes[0].get_xlabel() == "env steps per task, prefill included"
+    assert suptitle(drawn["curves"]).splitlines()[-1] == f"{BUDGET}, 1 seed (0)"
+    drawn.clear()
+    dirs = {"a": seeds[:2], "b": seeds[2:]}
+    figures.comparison_figures(dirs, tmp_path / "cmp", reps=20, band_reps=20)
+    assert set(drawn) == {"comparison_curves", "interval_estimates", "performance_profile"}
+    for fig in drawn.values():
+        assert suptitle(fig).splitlines()[-1] == f"{BUDGET}, 1-2 seeds per column"
+    assert "none for a column of one seed" in suptitle(drawn["comparison_curves"])

@@ -6,6 +6,7 @@ from __future__ import annotations
 import subprocess
 import sys
 from importlib import metadata
+from pathlib import Path
 
 import pytest
 
@@ -57,3 +58,16 @@ def test_provenance_records_commit_command_line_and_versions(tmp_path):
     assert versions["jax"] == metadata.version("jax")
     assert versions["python"].count(".") == 2
     assert all(isinstance(v, str) for v in versions.values())  # every one is installed here
+
+
+def test_git_dirty_counts_untracked_files(tmp_path):
+    """A file git does not ignore, new in the checkout, makes the tree differ from its commit."""
+    root = Path(__file__).resolve().parents[1]
+    if provenance()["git_commit"] is None:
+        pytest.skip("not a git checkout")
+    untracked = root / f"untracked-{tmp_path.name}.txt"
+    untracked.write_text("not committed")
+    try:
+        assert provenance()["git_dirty"] is True
+    finally:
+        untracked.unlink()

@@ -325,6 +325,14 @@ def test_interrupted_and_killed_run_resumes_exactly(tmp_path):
     assert mid_write, "no kill landed during a checkpoint write"
     assert resumed_after(finish(launch(["--out", run_dir]))) == step
     finish(straight)
+    # config.json keeps the first start's provenance; starts.jsonl has every start
+    starts = [json.loads(line) for line in (run_dir / "starts.jsonl").read_text().splitlines()]
+    first = json.loads((run_dir / "config.json").read_text())["provenance"]
+    assert first == starts[0]["provenance"] and "--epochs" in first["command_line"]
+    assert starts[0]["resumed_after_epoch"] is None and len(starts) >= 3  # first, killed, last
+    assert all(s["resumed_after_epoch"] is not None for s in starts[1:])
+    assert starts[-1]["resumed_after_epoch"] == step and starts[-1]["config_changes"] == {}
+    assert starts[-1]["provenance"]["command_line"].endswith(f"--out {run_dir}")
     assert [r["epoch"] for r in records(run_dir)] == list(range(EPOCHS))
     assert records(run_dir) == records(whole)
     last = records(whole)[-1]  # a real Meta-World evaluation: 500 steps of the policy

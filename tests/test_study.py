@@ -54,7 +54,7 @@ def test_a_finished_study_is_reused_and_answers_its_questions(tmp_path, monkeypa
 
     out = tmp_path / "study"
     finished_study(out, seeds=3, camrl_success=0.5)
-    monkeypatch.setattr(compare.subprocess, "run", no_training)
+    monkeypatch.setattr(compare, "start_run", no_training)
     assert study.main([*ARGV, "--out", str(out)]) == 0
     assert capsys.readouterr().out.count("using the finished run") == 15
     md = (out / "study.md").read_text()
@@ -68,7 +68,7 @@ def test_a_finished_study_is_reused_and_answers_its_questions(tmp_path, monkeypa
 def test_two_seeds_support_no_claim(tmp_path, monkeypatch):
     out = tmp_path / "study"
     finished_study(out, seeds=2, camrl_success=0.0)
-    monkeypatch.setattr(compare.subprocess, "run", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(compare, "start_run", lambda cmd: pytest.fail("trained"))
     assert study.main([*ARGV, "--seeds", "2", "--out", str(out)]) == 0
     md = (out / "study.md").read_text()
     assert "**2 seed(s) support no claim**" in md and "no claim (too few seeds)" in md

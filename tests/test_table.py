@@ -10,6 +10,7 @@ import pytest
 
 from camrl_jax.table import (
     Table,
+    csv_number,
     latex_escape,
     tables_from_csv,
     tables_to_csv,
@@ -89,6 +90,10 @@ def test_markdown_table():
 def test_latex_escape():
     assert latex_escape("a_b 50% x&y $1 #2 {c} ~^\\") == (
         r"a\_b 50\% x\&y \$1 \#2 \{c\} \textasciitilde{}\textasciicircum{}\textbackslash{}"
+    )
+    # the default OT1 encoding prints a bare ">" as "¿", "<" as "¡" and "|" as an em dash
+    assert latex_escape("P(X > sac) < 1 | x − y") == (
+        r"P(X \textgreater{} sac) \textless{} 1 \textbar{} x $-$ y"
     )
 
 
@@ -176,4 +181,17 @@ def test_text_tables_of_ready_made_cells():
     assert r"\caption{50\% \& more}" in tex and r"\label{tab:x}" in tex
     assert r"algorithm & IQM & x $-$ sac \\" in tex
     # the rule before the last (summary) row
-    assert tex.index(r"\midrule", tex.index(r"\midrule") + 1) < tex.index("a|b")
+    assert tex.index(r"\midrule", tex.index(r"\midrule") + 1) < tex.index(r"a\textbar{}b")
+    header = ["algorithm", "P(X > sac)"]
+    tex = text_table_latex(header, [["a", "0.5"]], "P(X > sac): improvement", "tab:y")
+    assert r"algorithm & P(X \textgreater{} sac) \\" in tex and ">" not in tex
+
+
+def test_csv_numbers_are_plain_floats():
+    # numpy 2's repr of its scalars is "np.float64(0.04)": a CSV of those reads as strings
+    assert [csv_number(x) for x in (np.float64(0.04), np.float32(0.5), 3, NAN)] == [
+        "0.04",
+        "0.5",
+        "3.0",
+        "",
+    ]

@@ -42,6 +42,7 @@ def write_run(run_dir: Path, evals, tasks="mt3", epochs=2, written=None, seed=No
     records = []
     for epoch in range(written):
         record = {"epoch": epoch, "train_return": [0.0] * len(names)}
+        record["env_steps"] = config["prefill"] + (epoch + 1) * config["steps_per_epoch"]
         if epoch in at:
             record["eval_return"], record["eval_success"] = at[epoch]
             record["eval_episodes"] = 50 if epoch == epochs - 1 else 10
@@ -102,9 +103,10 @@ def test_load_group_needs_config_json(compare_dir):
 
 
 PROTOCOL = (
-    "Budget: 1,000 env steps per task (2 epochs x 500, after 5,000 random prefill steps); "
-    "2 seed(s); final evaluation: 50 deterministic episodes per task. With fewer than 3 seeds "
-    "no claim of a difference is possible."
+    "Budget: 6,000 env steps per task, counting the 5,000 random prefill steps (2 epochs x 500 "
+    "= 1,000 training steps; evaluation not counted); 2 seed(s); final evaluation: 50 "
+    "deterministic episodes per task. With fewer than 3 seeds no claim of a difference is "
+    "possible."
 )
 
 
@@ -143,7 +145,7 @@ def test_rebuild_from_a_compare_directory(compare_dir, capsys):
     tex = (compare_dir / "compare.tex").read_text()
     assert r"\label{tab:compare-return}" in tex and r"\label{tab:compare-aggregates}" in tex
     assert r"reach-v3 & 8.0 (0.0) & \textbf{12.0} (2.0) \\" in tex
-    assert "Budget: 1,000 env steps per task" in tex
+    assert "Budget: 6,000 env steps per task, counting the 5,000 random prefill" in tex
     scores = json.loads((compare_dir / "compare-scores.json").read_text())
     assert scores["score"] == "success" and scores["tasks"] == MT3
     assert scores["columns"]["sac"]["success"] == [[1.0, 0.0, 0.0], [1.0, 0.0, 1.0]]
@@ -192,8 +194,9 @@ def test_success_rows_only_for_suites_with_a_success_flag(tmp_path):
 def test_protocol_text_states_budget_seeds_and_episodes():
     config = {"epochs": 25, "steps_per_epoch": 500, "prefill": 0}
     assert tables.protocol_text(config, 3, [50, 50, 50]) == (
-        "Budget: 12,500 env steps per task (25 epochs x 500); 3 seed(s); final evaluation: "
-        "50 deterministic episodes per task."
+        "Budget: 12,500 env steps per task, no prefill (25 epochs x 500 = 12,500 training "
+        "steps; evaluation not counted); 3 seed(s); final evaluation: 50 deterministic "
+        "episodes per task."
     )
     assert "fewer than 3 seeds" in tables.protocol_text(config, 2, [50])
     assert "1-50 deterministic episodes" in tables.protocol_text(config, 3, [1, 50, None])
@@ -268,16 +271,16 @@ def write_planned(out: Path, argv: list[str], data: dict) -> dict:
 
 
 def fake_training(monkeypatch, final, epochs: int = 2, tasks: str = "mt3") -> list:
-    """compare's `subprocess.run` replaced: each run.py command writes a finished run of
+    """compare's `start_run` replaced: each run.py command writes a finished run of
     `epochs` epochs with the final evaluation `final` into its `--out`. Returns the commands."""
     commands = []
 
-    def record_run(cmd, **kwargs):
+    def record_run(cmd):
         commands.append(cmd)
         write_run(Path(cmd[cmd.index("--out") + 1]), [final], tasks=tasks, epochs=epochs)
-        return subprocess.CompletedProcess(cmd, 0)
+        return 0
 
-    monkeypatch.setattr(compare.subprocess, "run", record_run)
+    monkeypatch.setattr(compare, "start_run", record_run)
     return commands
 
 
@@ -300,7 +303,7 @@ def test_compare_reuses_runs_of_the_same_settings(tmp_path, monkeypatch, capsys)
     assert {run_dir for run_dir, _, _ in plan.values()} == {
         out / column / f"seed{s}" for column in finals for s in (0, 1)
     }
-    monkeypatch.setattr(compare.subprocess, "run", no_training)
+    monkeypatch.setattr(compare, "start_run", no_training)
     assert compare.main([*argv, "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert printed.count("using the finished run") == 8

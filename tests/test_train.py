@@ -57,7 +57,11 @@ def test_run_writes_the_run_directory(tmp_path):
     expected = np.column_stack([[*returns, returns.mean()], [*success, success.mean()]])
     np.testing.assert_allclose(table, expected, rtol=0, atol=5e-5 + 1e-9)  # 4 decimals
     markdown = (run_dir / "results.md").read_text()
-    assert markdown.startswith(f"# Results after epoch 2 ({last['env_steps']} env steps per task)")
+    assert markdown.startswith(
+        "# Results after epoch 2 (20 env steps per task: 4 training steps and 16 random prefill "
+        "steps; evaluation not counted)"
+    )
+    assert b"\r" not in (run_dir / "results.csv").read_bytes()
     assert "1 episode per task" in markdown and "| task | mean return | success rate |" in markdown
     cells = {}
     for line in markdown.splitlines():

@@ -20,9 +20,11 @@ class Recorder:
         self.main = distributed.is_main()
         self.checkpointer = Checkpointer(self.run_dir)
         self.logger = None
+        self.steps_per_epoch = None  # the run's (results.md's budget)
 
     def open(self, description: dict) -> None:
         """Start writing: `config.json` holds `description` (`Trainer.describe`)."""
+        self.steps_per_epoch = description.get("config", {}).get("steps_per_epoch")
         if self.main:
             self.logger = RunLogger(self.run_dir, self.task_names)
             self.logger.write_config(description)
@@ -33,7 +35,7 @@ class Recorder:
         if self.main:
             self.logger.log_epoch(record)
             if "eval_return" in record:
-                write_results(self.run_dir, self.task_names, record)
+                write_results(self.run_dir, self.task_names, record, self.steps_per_epoch)
 
     def log_events(self, epoch: int, events: list[str], process: int | None = None) -> None:
         """Append this epoch's env-worker restarts (each naming its task) to `events.log`."""
