@@ -124,10 +124,18 @@ def write_scores(out: Path, stem: str, runs: dict, run_dirs: dict | None, fields
     (Path(out) / f"{stem}-scores.csv").write_text(score_csv(runs), encoding="utf-8")
 
 
-def command_line(script: str, argv) -> str | None:
-    """The command `python <script> <argv>` as one shell line (None: argv None, the process's
-    own command line is the one)."""
-    return None if argv is None else shlex.join([sys.executable, script, *argv])
+def command_line(script: str, argv) -> str:
+    """The command `python <script> <argv>` as one shell line (argv None: this process's own
+    arguments), the interpreter and the script relative to the working directory where they lie
+    inside it (`.venv/bin/python experiments/tables.py`), as a user would type it."""
+    argv = sys.argv[1:] if argv is None else argv
+    return shlex.join([_as_typed(sys.executable), _as_typed(script), *argv])
+
+
+def _as_typed(path: str) -> str:
+    """`path` relative to the working directory if it lies inside it."""
+    path = Path(path).absolute()
+    return str(path.relative_to(Path.cwd()) if path.is_relative_to(Path.cwd()) else path)
 
 
 def made_by(command: str | None = None, source: dict | None = None) -> dict:
