@@ -5,6 +5,7 @@
     python experiments/bench.py train --tasks mt10 --seconds 30
     python experiments/bench.py camrl --tasks 50
     python experiments/bench.py brax --tasks cheetah-vel
+    python experiments/bench.py epochs --tasks mt10
 
 `update`: task-updates/s of the jitted T-task update (one update of T tasks = T task-updates)
 of `--algo` (default `sac`; a comma-separated list or `all` measures every algorithm one after
@@ -18,6 +19,9 @@ single-task updates that follow it.
 
 `brax`: env-steps/s of the on-device Brax epoch against the same suite stepped from Python
 through the generic trainer, and env-only rates of both (a jitted scan, a Python loop).
+
+`epochs`: CAMRL's parallel and curriculum epochs of one run, alternately, and the parts of a
+curriculum epoch (`experiments/bench_epochs.py`).
 
 `train`: end-to-end env-steps/s of the training loop with acting overlapped with learning
 (`env_steps_per_s`) and without (`sequential_steps_per_s`), with `env_only_steps_per_s` (random
@@ -458,9 +462,20 @@ def main(argv=None) -> int:
     b.add_argument("--seconds", type=float, default=30.0)
     b.add_argument("--prefill", type=int, default=1000)
     b.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
+    e = sub.add_parser("epochs", help="CAMRL's parallel against its curriculum epochs")
+    e.add_argument("--tasks", default="mt10")
+    e.add_argument("--envs", default="async")
+    e.add_argument("--rounds", type=int, default=3, help="timed pairs of epochs (after one)")
+    e.add_argument("--prefill", type=int, default=1000)
+    e.add_argument("--no-overlap", action="store_true", help="OVERLAP=0")
+    e.add_argument("--devices", type=int, default=None, help="host devices (default: cores)")
     args = p.parse_args(argv)
     use_all_cpu_cores(args.devices, getattr(args, "cpu_acting_device", False))
     benches = {"update": bench_update, "camrl": bench_camrl, "train": bench_train}
+    if args.bench == "epochs":
+        from bench_epochs import bench_epochs
+
+        benches["epochs"] = bench_epochs
     run = {**benches, "brax": bench_brax}[args.bench]
     result = run(args)
     print(json.dumps(result))
