@@ -47,9 +47,10 @@ class PartTimer:
         return parts
 
 
-def bench_epochs(args) -> dict:
+def bench_epochs(args, env=None, **changes) -> dict:
     """Prefill, one epoch of each kind to compile, then `args.rounds` pairs of a parallel and a
-    curriculum epoch of the same run (its state carries on from epoch to epoch)."""
+    curriculum epoch of the same run (its state carries on from epoch to epoch). `env` and
+    `changes` (config fields) are the tests'."""
     from camrl_jax.config import TrainConfig
     from camrl_jax.train import Trainer
 
@@ -61,8 +62,8 @@ def bench_epochs(args) -> dict:
         overlap=not args.no_overlap,
         progress=False,
         epochs=1000,
-    )
-    trainer = Trainer(cfg)
+    ).replace(**changes)
+    trainer = Trainer(cfg, env)
     try:
         schedule, loop, timer = trainer.schedule, trainer.loop, PartTimer()
         timer.wrap(schedule, "mutual_evaluation", "mutual_eval_s")
