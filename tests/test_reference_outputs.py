@@ -24,6 +24,10 @@ What is guaranteed where:
   difference per epoch; `rtol_e` is `SAFETY` times the largest drift up to epoch e (at least
   `FLOOR`). Measured on AMD EPYC for fake-distral, the most sensitive case: 1.5e-5, 5.7e-5 and
   1.8e-4 at epochs 0-2; an Intel Xeon gave 3.1e-4 at epoch 2 (issue 31), within 10 times.
+  Where another rounding changes a discrete outcome (on Brax's chaotic cheetah, CAMRL's
+  curriculum order by epoch 2), `--record` finds the epoch (`diverges_at`), and elsewhere the
+  check covers the epochs before it and not the final arrays: beyond it, no two machine
+  kinds can be expected to agree.
 
 In the suite: the five cases on conftest's `FakeTaskEnv` ('fake-<algo>'), jitted as users' runs
 are, with the suite's fast-compile XLA flags (conftest); the cross-machine comparison is also
@@ -204,13 +208,17 @@ def _compare_value(where: str, a, b, rtol: float | None) -> None:
 
 def compare(got: dict, want: dict, tolerance: dict | None) -> None:
     """AssertionError naming the first difference: bitwise if `tolerance` is None, else to
-    `tolerance(want)`'s relative tolerances (module docstring)."""
+    `tolerance(want)`'s relative tolerances, for the epochs it has (and the arrays unless it
+    has none for them: the module docstring's diverging cases)."""
     records, arrays = got["records"], got["arrays"]
     assert len(records) == len(want["records"]), "another number of records"
-    for epoch, (a, b) in enumerate(zip(records, want["records"])):
+    compared = len(records) if tolerance is None else len(tolerance["records"])
+    for epoch, (a, b) in enumerate(zip(records[:compared], want["records"])):
         rtol = None if tolerance is None else tolerance["records"][epoch]
         _compare_value(f"epoch {epoch}", a, b, rtol)
     assert sorted(arrays) == sorted(want["arrays"]), "other checkpoint arrays"
+    if tolerance is not None and tolerance["arrays"] is None:
+        return
     for name, w in want["arrays"].items():
         g = arrays[name]
         for key in ("dtype", "nonfinite"):
@@ -228,15 +236,22 @@ def compare(got: dict, want: dict, tolerance: dict | None) -> None:
 def measure_drift(got: dict, want: dict) -> dict:
     """How far `got` (another machine kind, emulated) is from `want`: `{"records": [largest
     relative difference of a float, per epoch], "arrays": largest of the float arrays' sums}`,
-    by `compare`'s measures; an AssertionError if anything else differs."""
-    compare(got, want, {"records": [np.inf] * len(want["records"]), "arrays": np.inf})
-    per_epoch = [
-        max(
-            (abs(x - y) / max(abs(y), SCALE_FLOOR) for x, y in zip(_floats(a), _floats(b))),
-            default=0.0,
-        )
-        for a, b in zip(got["records"], want["records"])
-    ]
+    by `compare`'s measures. Where a non-float field differs (a curriculum order that another
+    rounding flipped), the records stop before that epoch, `diverges_at` names it, and
+    `arrays` is None (the final arrays are not comparable); the same where an integer array or
+    a count of non-finite entries differs."""
+    per_epoch = []
+    for epoch, (a, b) in enumerate(zip(got["records"], want["records"])):
+        try:
+            _compare_value(f"epoch {epoch}", a, b, np.inf)
+        except AssertionError:
+            return {"records": per_epoch, "arrays": None, "diverges_at": epoch}
+        drifts = (abs(x - y) / max(abs(y), SCALE_FLOOR) for x, y in zip(_floats(a), _floats(b)))
+        per_epoch.append(max(drifts, default=0.0))
+    try:
+        compare(got, want, {"records": [np.inf] * len(per_epoch), "arrays": np.inf})
+    except AssertionError:
+        return {"records": per_epoch, "arrays": None, "diverges_at": len(per_epoch)}
     arrays = [
         abs(got["arrays"][name]["sum"] - w["sum"]) / max(w["abs_sum"], SCALE_FLOOR)
         for name, w in want["arrays"].items()
@@ -259,13 +274,17 @@ def _floats(value):
 
 def tolerance(want: dict) -> dict:
     """The relative tolerances of a case on another machine kind: `SAFETY` times the largest
-    measured drift up to each epoch (arrays: the largest of all), at least `FLOOR`."""
+    measured drift up to each epoch (arrays: the largest of all), at least `FLOOR`; only for
+    the epochs before the first at which an emulation diverged, and none for the arrays (None)
+    if one did (`measure_drift`)."""
     drift = want.get("drift")
     assert drift, "no measured drift for this case: record it again (--record) to measure it"
-    per_epoch = np.max([d["records"] for d in drift.values()], axis=0)
-    running = np.maximum.accumulate(np.maximum(per_epoch, FLOOR))
-    arrays = max(FLOOR, *(d["arrays"] for d in drift.values()))
-    return {"records": [SAFETY * float(r) for r in running], "arrays": SAFETY * arrays}
+    epochs = min(len(d["records"]) for d in drift.values())
+    per_epoch = np.max([d["records"][:epochs] for d in drift.values()], axis=0, initial=0.0)
+    running = np.maximum.accumulate(np.maximum(np.atleast_1d(per_epoch)[:epochs], FLOOR))
+    diverged = any(d["arrays"] is None for d in drift.values())
+    arrays = None if diverged else SAFETY * max(FLOOR, *(d["arrays"] for d in drift.values()))
+    return {"records": [SAFETY * float(r) for r in running], "arrays": arrays}
 
 
 def check(got: dict, want: dict, rerun) -> str:
@@ -279,7 +298,13 @@ def check(got: dict, want: dict, rerun) -> str:
         compare(rerun(), got, None)
     except AssertionError as error:
         raise AssertionError(f"not deterministic on this machine: {error}") from None
-    compare(got, want, tolerance(want))
+    rtol = tolerance(want)
+    compare(got, want, rtol)
+    if len(rtol["records"]) < len(want["records"]) or rtol["arrays"] is None:
+        return (
+            f"to the measured cross-machine tolerance, epochs 0-{len(rtol['records']) - 1} "
+            "(other machine kinds diverge after them)"
+        )
     return "to the measured cross-machine tolerance"
 
 
@@ -409,6 +434,31 @@ def test_nested_records_are_compared_field_by_field():
             _compare_value("r", other, want, rtol=1.0)
     with pytest.raises(AssertionError, match="mode"):
         _compare_value("r", {**want, "mode": "parallel"}, want, rtol=1.0)
+
+
+def test_a_case_whose_machine_kinds_diverge_is_checked_before_the_divergence():
+    """Another rounding flips an order at epoch 1: `measure_drift` finds it, and elsewhere the
+    check compares epoch 0 (to its tolerance) and neither later epochs nor the arrays."""
+    array = {"sha256": "a", "dtype": "float32", "sum": 1.0, "abs_sum": 1.0, "nonfinite": 0}
+    want = {
+        "records": [{"loss": 1.0, "order": [0, 1]}, {"loss": 2.0, "order": [1, 0]}],
+        "arrays": {"w": array},
+        "machine": {"cpu": "A"},
+    }
+    other = copy.deepcopy(want)
+    other["records"][0]["loss"] = 1.0 + 1e-6
+    other["records"][1] = {"loss": 5.0, "order": [0, 1]}
+    other["arrays"]["w"] = {**array, "sha256": "b", "sum": 3.0}
+    other["machine"] = {"cpu": "B"}
+    drift = measure_drift(other, want)
+    assert drift["diverges_at"] == 1 and drift["arrays"] is None
+    assert drift["records"][0] == pytest.approx(1e-6)
+    want["drift"] = {"no-fma": drift}
+    assert tolerance(want) == {"records": [pytest.approx(1e-5)], "arrays": None}
+    assert "epochs 0-0" in check(other, want, rerun=lambda: copy.deepcopy(other))
+    other["records"][0]["loss"] = 1.001
+    with pytest.raises(AssertionError, match=r"epoch 0\.loss"):
+        check(other, want, rerun=lambda: copy.deepcopy(other))
 
 
 # --- the command line ---
