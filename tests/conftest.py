@@ -57,9 +57,9 @@ def pytest_generate_tests(metafunc):
 # The costliest files first (measured with --durations), so that the two pytest-xdist workers
 # end together; the rest in file order.
 HEAVIEST_FIRST = (
-    "test_resume", "test_sharding", "test_algorithms", "test_envs_brax", "test_curriculum",
-    "test_loop_device", "test_evaluate", "test_shared_sac", "test_sac", "test_distral",
-    "test_envs_metaworld", "test_ac",
+    "test_reference_outputs", "test_run_outputs", "test_resume", "test_sharding",
+    "test_algorithms", "test_envs_brax", "test_curriculum", "test_loop_device", "test_evaluate",
+    "test_shared_sac", "test_sac", "test_distral", "test_envs_metaworld", "test_ac",
 )  # fmt: skip
 
 

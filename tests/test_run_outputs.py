@@ -11,6 +11,7 @@ import signal
 import sys
 from pathlib import Path
 
+import jax
 import pandas as pd
 import pytest
 
@@ -102,7 +103,8 @@ def test_every_file_of_a_camrl_run_loads_as_a_user_would(tmp_path):
         warmup_epochs=1, always_curriculum=True, fw_iters=2, mutual_pairs=1, mutual_horizon=6
     )
     cfg = tiny_train_config(algo="camrl", epochs=3, camrl=camrl, out=str(tmp_path / "run"))
-    run_dir = camrl_jax.train.train(cfg, FakeTaskEnv())
+    with jax.disable_jit(False):  # as users' runs are (op by op it takes minutes)
+        run_dir = camrl_jax.train.train(cfg, FakeTaskEnv())
     names = json.loads((run_dir / "config.json").read_text())["task_names"]
 
     results = pd.read_csv(run_dir / "results.csv")
@@ -137,10 +139,11 @@ def test_a_resume_keeps_the_first_start_in_config_json_and_records_each_start(
     tmp_path, monkeypatch
 ):
     out = tmp_path / "run"
-    monkeypatch.setattr(sys, "argv", ["first-start", "--epochs", "1"])
-    camrl_jax.train.train(tiny_train_config(epochs=1, out=str(out)), FakeTaskEnv())
-    monkeypatch.setattr(sys, "argv", ["second-start"])
-    camrl_jax.train.train(tiny_train_config(epochs=2, out=str(out)), FakeTaskEnv())
+    with jax.disable_jit(False):  # (jitted: seconds)
+        monkeypatch.setattr(sys, "argv", ["first-start", "--epochs", "1"])
+        camrl_jax.train.train(tiny_train_config(epochs=1, out=str(out)), FakeTaskEnv())
+        monkeypatch.setattr(sys, "argv", ["second-start"])
+        camrl_jax.train.train(tiny_train_config(epochs=2, out=str(out)), FakeTaskEnv())
     config = json.loads((out / "config.json").read_text())
     assert config["provenance"]["command_line"].endswith("first-start --epochs 1")
     assert config["config"]["epochs"] == 2
@@ -174,13 +177,15 @@ def test_a_seed_group_resumes_by_its_folder_alone_and_finishes_every_seed(
         raise RunInterrupted(signal.SIGINT, saved=True, run_dir=Path(cfg.out), epoch=1)
 
     monkeypatch.setattr(camrl_jax.train, "train", interrupted_in_seed_1)
-    assert run.main([*RUN_FLAGS, "--seeds", "2", "--out", str(group)]) == 130
+    with jax.disable_jit(False):  # (jitted: seconds)
+        assert run.main([*RUN_FLAGS, "--seeds", "2", "--out", str(group)]) == 130
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert f"a seed of the group {group}" in line and line.endswith(f"make experiment OUT={group}")
     seed0 = (group / "seed0" / "metrics.jsonl").read_bytes()
 
     monkeypatch.setattr(camrl_jax.train, "train", lambda cfg: real_train(cfg, FakeTaskEnv()))
-    assert run.main(["--out", str(group), "--no-figures"]) == 0
+    with jax.disable_jit(False):
+        assert run.main(["--out", str(group), "--no-figures"]) == 0
     assert "finished (2 epochs), skipped" in capsys.readouterr().out
     assert (group / "seed0" / "metrics.jsonl").read_bytes() == seed0
     for seed in (0, 1):
