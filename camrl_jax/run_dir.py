@@ -112,3 +112,13 @@ def keep_metrics_before(path: Path, epoch: int) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text("".join(keep), encoding="utf-8")
     os.replace(tmp, path)
+
+
+def set_aside_if_unresumable(run_dir: Path) -> None:
+    """A run directory with records but no checkpoint cannot be resumed: move it to
+    `<dir>.interrupted-<time>` (nothing is deleted) so the run starts again."""
+    if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
+        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+        aside = run_dir.with_name(f"{run_dir.name}.interrupted-{stamp}")
+        run_dir.rename(aside)
+        print(f"{run_dir} was interrupted before its first checkpoint: moved to {aside}")

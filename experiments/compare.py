@@ -44,6 +44,7 @@ from tables import (
 
 from camrl_jax.aggregate import BOOTSTRAP_REPS
 from camrl_jax.config import TrainConfig, config_differences, config_fields
+from camrl_jax.run_dir import set_aside_if_unresumable
 
 
 def finished(run_dir: Path, epochs: int) -> bool:
@@ -91,18 +92,6 @@ def place_run(out: Path, column: str, seed: int, cfg):
         shown = "; ".join(f"{name}: {a!r} there, {b!r} here" for name, a, b in differ)
         print(f"{column} seed {seed}: {run_dir} holds a run with other settings ({shown})")
     raise ConfigError(f"no directory for {column} seed {seed}: {run_dir} is taken as well")
-
-
-def set_aside_if_unresumable(run_dir: Path) -> None:
-    """A run directory with records but no checkpoint cannot be resumed: move it to
-    `<dir>.interrupted-<time>` (nothing is deleted) so the run starts again."""
-    from camrl_jax.run_dir import has_checkpoint
-
-    if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
-        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        aside = run_dir.with_name(f"{run_dir.name}.interrupted-{stamp}")
-        run_dir.rename(aside)
-        print(f"{run_dir} was interrupted before its first checkpoint: moved to {aside}")
 
 
 def start_run(cmd: list[str]) -> int:

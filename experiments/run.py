@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
-import json
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,6 +70,7 @@ def main(argv=None) -> int:
     from camrl_jax.checkpoint import CheckpointError, CheckpointMismatchError
     from camrl_jax.envs import MissingDependencyError
     from camrl_jax.interrupt import RunInterrupted
+    from camrl_jax.run_dir import set_aside_if_unresumable
     from camrl_jax.train import NonFiniteError, train
 
     try:
@@ -90,7 +89,7 @@ def main(argv=None) -> int:
                 run_dirs.append(Path(cfg.out))
                 continue
             if group is not None:
-                restart_if_unsaved(Path(cfg.out))
+                set_aside_if_unresumable(Path(cfg.out))
             run_dirs.append(train(cfg))
             print(f"run written to {run_dirs[-1]}")
     except (ConfigError, MissingDependencyError, CheckpointError, CheckpointMismatchError) as e:
@@ -171,7 +170,7 @@ def claim_seed_group(configs: list) -> Path | None:
     from camrl_jax.cli import SEED_GROUP_FILE, seed_group
     from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, config_differences, validate
     from camrl_jax.envs import TASK_SETS
-    from camrl_jax.logging import to_jsonable
+    from camrl_jax.logging import write_json
     from camrl_jax.run_dir import is_run_dir
 
     first = configs[0]
@@ -206,12 +205,10 @@ def claim_seed_group(configs: list) -> Path | None:
             raise ConfigError(f"the seed group in '{folder}' ran with other settings: {shown}")
     if distributed.is_main():
         stored = {"project": "camrl_jax", "seeds": len(configs)}
-        stored["config"] = to_jsonable(dataclasses.asdict(cfg))
+        stored["config"] = dataclasses.asdict(cfg)
         try:
             folder.mkdir(parents=True, exist_ok=True)
-            tmp = folder / f"{SEED_GROUP_FILE}.tmp"
-            tmp.write_text(json.dumps(stored, indent=1) + "\n", encoding="utf-8")
-            os.replace(tmp, folder / SEED_GROUP_FILE)
+            write_json(folder / SEED_GROUP_FILE, stored)  # atomically
         except OSError as e:
             raise ConfigError(f"cannot write the seed group '{folder}': {e.strerror}") from None
     return folder
@@ -228,19 +225,6 @@ def finished(cfg) -> bool:
         return False
     stored = stored_run_config(cfg.out)
     return stored is not None and not config_differences(stored, cfg, RESUMABLE_FIELDS)
-
-
-def restart_if_unsaved(run_dir: Path) -> None:
-    """A seed of a resumed group stopped before its first checkpoint (less than an epoch: a
-    run directory without a checkpoint is never written over) moves aside, to
-    `seed<s>.interrupted-<time>/`, and starts again."""
-    from camrl_jax.run_dir import has_checkpoint
-
-    if (run_dir / "metrics.jsonl").exists() and not has_checkpoint(run_dir):
-        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        aside = run_dir.with_name(f"{run_dir.name}.interrupted-{stamp}")
-        run_dir.rename(aside)
-        print(f"{run_dir}: stopped before its first checkpoint; moved to {aside}, started again")
 
 
 def latest_run(cfg, seeds: int) -> Path:
