@@ -54,12 +54,15 @@ def pytest_generate_tests(metafunc):
         metafunc.parametrize("jit_variant", JIT_VARIANTS, indirect=True)
 
 
-# The costliest files first (measured with --durations), so that the two pytest-xdist workers
-# end together; the rest in file order.
+# The costliest files first (worker-seconds measured with --durations), so that the two
+# pytest-xdist workers, each given whole files (`--dist loadfile`, Makefile), end together; the
+# rest in file order.
 HEAVIEST_FIRST = (
-    "test_reference_outputs", "test_run_outputs", "test_resume", "test_sharding",
-    "test_algorithms", "test_envs_brax", "test_curriculum", "test_loop_device", "test_evaluate",
-    "test_shared_sac", "test_sac", "test_distral", "test_envs_metaworld", "test_ac",
+    "test_resume", "test_sharding", "test_reference_outputs", "test_algorithms", "test_sac",
+    "test_evaluate", "test_envs_brax", "test_ac", "test_shared_sac", "test_loop_device",
+    "test_train", "test_envs_metaworld", "test_figures", "test_distral", "test_softmodule",
+    "test_camrl_schedule", "test_curriculum", "test_env_state", "test_sac_discrete",
+    "test_run_outputs", "test_cli", "test_frank_wolfe", "test_worker_restart", "test_checkpoint",
 )  # fmt: skip
 
 

@@ -22,6 +22,8 @@ import numpy as np
 import pytest
 from brax.envs.ant import Ant
 from brax.envs.half_cheetah import Halfcheetah
+from conftest import tiny_train_config
+from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax.envs import StepResult, UnknownTaskSetError
 from camrl_jax.envs.brax import (
@@ -37,11 +39,10 @@ from camrl_jax.envs.brax import (
     make_device_env,
 )
 from camrl_jax.envs.registry import ANT_DIR_TASKS, CHEETAH_VEL_TASKS
+from camrl_jax.train import make_trainer
 
 DIMS = {"cheetah-vel": (10, 17, 6), "ant-dir": (8, 27, 8)}  # T, obs_dim, act_dim
 SHORT = 3  # episode length of the stepping tests: the time limit comes after 3 steps
-
-pytestmark = pytest.mark.xdist_group("brax")  # one worker compiles Brax
 
 
 def _plain(tree):
@@ -334,3 +335,18 @@ def test_ant_dir_reward_termination_and_fresh_reset() -> None:
     _assert_trees(state2, fresh, exact=False)  # the same reset, compiled inside step_one
     np.testing.assert_allclose(out2.obs, fresh.obs, rtol=1e-5, atol=1e-5)  # (another program)
     assert not np.array_equal(out2.obs, state0.obs)
+
+
+@pytest.mark.slow
+def test_brax_suites_train_on_device_by_default():
+    """The one real-Brax check of the on-device loop (`tests/test_loop_device.py` tests it on a
+    fake pure-JAX env): the trainer choice, and brax's env state (its physics state too) split
+    over the task mesh. That brax's step runs as the loop's `lax.scan` body is checked by the
+    shape test above."""
+    env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
+    trainer = make_trainer(tiny_train_config(algo="sac"), env)
+    assert (trainer.loop.kind, trainer.schedule.kind) == ("device", "parallel")
+    split = NamedSharding(trainer.mesh, PartitionSpec("tasks"))
+    leaves = jax.tree.leaves(trainer.env.env_state)
+    assert len(leaves) > 4 and all(x.sharding == split for x in leaves)
+    assert make_trainer(tiny_train_config(algo="sac", on_device=False), env).loop.kind == "host"

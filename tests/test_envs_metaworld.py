@@ -292,13 +292,22 @@ def test_async_matches_sync_and_step_task_moves_one_env() -> None:
             act = rng.uniform(-1, 1, ACT_DIM).astype(np.float32)
             _assert_equal_results(aenv.step_task(1, act), senv.step_task(1, act))
             assert aenv.path_lengths().tolist() == [0, k, 0]
+        # step_tasks: the async workers of tasks 2 and 0 step together, task 1 stays
+        assert aenv.steps_tasks_together and not senv.steps_tasks_together
+        pair = [rng.uniform(-1, 1, ACT_DIM).astype(np.float32) for _ in range(2)]
+        together = aenv.step_tasks([2, 0], pair)
+        for got, t, act in zip(together, [2, 0], pair):
+            _assert_equal_results(got, senv.step_task(t, act))
+        assert aenv.path_lengths().tolist() == [1, 3, 1]
+        with pytest.raises(ValueError, match="once per call"):
+            aenv.step_tasks([0, 0], pair)
         acts = aenv.random_actions(rng)
         res = aenv.step(acts)
         _assert_batched(res, 3)
         _assert_equal_results(res, senv.step(acts))
-        assert aenv.path_lengths().tolist() == [1, 4, 1]
+        assert aenv.path_lengths().tolist() == [2, 4, 2]
         np.testing.assert_array_equal(aenv.reset_task(2), senv.reset_task(2))
-        assert aenv.path_lengths().tolist() == [1, 4, 0]
+        assert aenv.path_lengths().tolist() == [2, 4, 0]
         # Drive task 1 through its time limit via the worker pipe; SAME_STEP reset in the worker.
         act = np.array([0.2, 0.4, -0.2, 0.0], np.float32)
         for k in range(5, HORIZON + 1):
@@ -308,10 +317,10 @@ def test_async_matches_sync_and_step_task_moves_one_env() -> None:
             sres = senv.step_task(1, act)
         _assert_equal_results(ares, sres)
         assert not np.allclose(ares.next_obs, ares.obs)
-        assert aenv.path_lengths().tolist() == [1, 0, 0]
+        assert aenv.path_lengths().tolist() == [2, 0, 0]
         acts = aenv.random_actions(rng)
         _assert_equal_results(aenv.step(acts), senv.step(acts))
-        assert aenv.path_lengths().tolist() == [2, 1, 1]
+        assert aenv.path_lengths().tolist() == [3, 1, 1]
     with make_env("mt1", seed=1, vector_strategy="sync") as other:
         assert not np.allclose(other.reset()[0, 36:39], goal_seed0)  # other seed, other goal
 

@@ -416,6 +416,47 @@ def test_a_mutual_evaluation_episode_cut_short_by_a_crash_is_run_again():
     assert steps_crashed == 2 + 2 * 4
 
 
+class TogetherFakeEnv(CrashingFakeEnv):
+    """`CrashingFakeEnv` whose tasks step together (as async workers do): records which tasks
+    each `step_tasks` call stepped."""
+
+    steps_tasks_together = True
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.calls = []
+
+    def step_tasks(self, tasks, actions):
+        self.calls.append(list(tasks))
+        return super().step_tasks(tasks, actions)
+
+
+def test_mutual_evaluation_steps_the_tasks_together_and_measures_what_one_by_one_does():
+    """Directions on different tasks in one `step_tasks` call, those on one task in their
+    order: the same returns and steps as running them one by one, also with a crash."""
+    directions = [(0, 2), (2, 0), (1, 2), (2, 1), (0, 1)]
+    config = camrl_config(Path("unused"), mutual_episodes=2, mutual_horizon=5)
+    results = {}
+    for together in (False, True):
+        env = TogetherFakeEnv(horizon=4) if together else CrashingFakeEnv(horizon=4)
+        trainer = Trainer(config, env=env)
+        act = trainer.schedule._act_deterministic
+        with trainer.loop.keep_training():
+            results[together] = trainer.loop.policies_on_tasks(directions, act)
+            env.crash_in = 3
+            results[together, "crash"] = trainer.loop.policies_on_tasks(directions, act)
+        assert env.restarts.sum() == 1
+    assert results[True] == results[False]
+    assert [n for _, n in results[True]] == [2 * 4] * 5  # the env's horizon of 4 ends each
+    for together in (False, True):  # the crashed episode is run again: only its steps differ
+        crashed = results[together, "crash"]
+        assert [p for p, _ in crashed] == [p for p, _ in results[True]]
+        steps = sorted(n for _, n in crashed)
+        assert steps[:-1] == [2 * 4] * 4 and steps[-1] > 2 * 4
+    assert sorted(map(len, env.calls))[-1] == 3  # tasks 2, 0 and 1 stepped together
+    assert len(env.calls) < 2 * 5 * 2 * 4  # fewer calls than steps
+
+
 def test_the_cli_exits_1_on_a_non_finite_evaluation(tmp_path, monkeypatch, capsys):
     """`experiments/run.py` maps `NonFiniteError` (raised by an evaluation too) to one line on
     stderr and exit code 1 (the run itself is faked)."""

@@ -4,8 +4,8 @@ same parameters out.
 The equality tests run on `fake_device_env` (a tiny pure-JAX `DeviceEnv` behind `BraxTaskEnv`,
 3-step episodes and task 0 terminating, so auto-resets happen inside an epoch): the on-device
 code is the same for any pure `device_env`, and this one costs neither Brax's compilation nor
-its eager steps (~10 s each). One test keeps a real Brax env (cheetah-vel): the trainer
-choice.
+its eager steps (~10 s each). The real-Brax check of the trainer choice is in
+tests/test_envs_brax.py, with the other tests that compile Brax.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ import numpy as np
 import pytest
 from conftest import assert_bitwise_equal, tiny_train_config
 from fake_device_env import fake_device_task_env
-from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax.checkpoint import Checkpointer, abstract
 from camrl_jax.config import CAMRLConfig
@@ -111,24 +110,6 @@ def test_on_device_curriculum_epoch_equals_the_host_driven_epoch():
     assert_close(host.state, device.state)
     assert_close(host.replay, device.replay)
     np.testing.assert_allclose(rec_host["train_return"], rec_device["train_return"], rtol=2e-4)
-
-
-@pytest.mark.slow
-@pytest.mark.xdist_group("brax")  # one worker compiles Brax
-def test_brax_suites_train_on_device_by_default():
-    """The one real-Brax check here: the trainer choice, and brax's env state (its physics
-    state too) split over the task mesh. That brax's step runs as the loop's `lax.scan` body
-    is checked in tests/test_envs_brax.py (its shape test); everything else of the loop is the
-    same for any pure `device_env`, tested above on the fake one."""
-    from camrl_jax.envs.brax import make_brax_env
-
-    env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
-    trainer = make_trainer(cfg(algo="sac"), env)
-    assert (trainer.loop.kind, trainer.schedule.kind) == ("device", "parallel")
-    split = NamedSharding(trainer.mesh, PartitionSpec("tasks"))
-    leaves = jax.tree.leaves(trainer.env.env_state)
-    assert len(leaves) > 4 and all(x.sharding == split for x in leaves)
-    assert make_trainer(cfg(algo="sac", on_device=False), env).loop.kind == "host"
 
 
 def test_pure_jax_envs_train_on_device_by_default():

@@ -64,9 +64,6 @@ from conftest import FAST_COMPILE_FLAGS, TINY_SAC, FakeTaskEnv, tiny_train_confi
 
 from camrl_jax.config import ACConfig, CAMRLConfig
 
-# One worker runs them all, so that the runs below are made once and shared.
-pytestmark = pytest.mark.xdist_group("reference_outputs")
-
 REFERENCE = Path(__file__).with_name("reference_outputs.json")
 ALGOS = ("sac", "camrl", "mtsac", "distral", "ac")
 FAKE_CASES = tuple(f"fake-{algo}" for algo in ALGOS)  # conftest's FakeTaskEnv

@@ -10,7 +10,7 @@ environment steps) with the loss `L + kappa * Omega_t`. Every epoch ends with th
 the epoch's record.
 
 The schedule drives any env loop of `camrl_jax.loop` (host-stepped or on device) through its
-`parallel_epoch`, `train_task`, `keep_training` and `policy_on_task`, and reads and writes the
+`parallel_epoch`, `train_task`, `keep_training` and `policies_on_tasks`, and reads and writes the
 learner's `state` and `replay`; it imports neither the loop nor the environments.
 """
 
@@ -174,22 +174,24 @@ class CAMRLSchedule:
     # --- mutual evaluation --------------------------------------------------------------------
     def mutual_evaluation(self) -> dict:
         """`mutual_pairs` random pairs `i != j`: task i's deterministic policy on task j and
-        j's on i, `p_ij` / `p_ji` = mean return (SPEC section 7). Steps are not budgeted. The
-        training episodes are not disturbed (`keep_training`)."""
+        j's on i, `p_ij` / `p_ji` = mean return (SPEC section 7), the episodes of different
+        tasks stepped together where the envs allow (`policies_on_tasks`). Steps are not
+        budgeted. The training episodes are not disturbed (`keep_training`)."""
         c, num_tasks = self.cfg, self.ctx.num_tasks
         if num_tasks < 2 or c.mutual_pairs == 0:
             return {}
-        performance, pairs, steps = np.asarray(self.camrl.performance).copy(), [], 0
+        performance, steps = np.asarray(self.camrl.performance).copy(), 0
+        pairs = [
+            [int(x) for x in self.mutual_rng.choice(num_tasks, 2, replace=False)]
+            for _ in range(c.mutual_pairs)
+        ]
+        directions = [d for i, j in pairs for d in ((i, j), (j, i))]
         with self.loop.keep_training() as touched:
-            for _ in range(c.mutual_pairs):
-                i, j = (int(x) for x in self.mutual_rng.choice(num_tasks, 2, replace=False))
-                for policy, task in ((i, j), (j, i)):
-                    performance[policy, task], n = self.loop.policy_on_task(
-                        policy, task, self._act_deterministic
-                    )
-                    steps += n
-                pairs.append([i, j])
-                touched.update((i, j))
+            touched.update(t for pair in pairs for t in pair)
+            results = self.loop.policies_on_tasks(directions, self._act_deterministic)
+        for (policy, task), (p, n) in zip(directions, results, strict=True):
+            performance[policy, task] = p
+            steps += n
         performance = jax.device_put(jnp.asarray(performance), self._replicated)
         self.camrl = self.camrl.replace(performance=performance)
         return {"mutual_pairs": pairs, "mutual_eval_steps": steps, "performance": performance}

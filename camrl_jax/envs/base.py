@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 import contextlib
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
@@ -101,6 +102,19 @@ class TaskEnv(abc.ABC):
     @abc.abstractmethod
     def step_task(self, t: int, action: np.ndarray) -> StepResult:
         """Step only task ``t`` with ``action`` [act_dim]; fields have no T axis (0-d scalars)."""
+
+    @property
+    def steps_tasks_together(self) -> bool:
+        """Whether `step_tasks` steps its tasks at once (envs in worker processes), and each
+        task's env draws its own randomness (so the order of other tasks' calls changes
+        nothing of it)."""
+        return False
+
+    def step_tasks(self, tasks: Sequence[int], actions: Sequence[np.ndarray]) -> list[StepResult]:
+        """Step the distinct tasks ``tasks`` (the others do not move), task ``tasks[k]`` with
+        ``actions[k]``: each one's `step_task` result. Suites whose envs run in workers step
+        them together (`steps_tasks_together`); this default steps them one after another."""
+        return [self.step_task(t, a) for t, a in zip(tasks, actions, strict=True)]
 
     def random_actions(self, rng: np.random.Generator) -> np.ndarray:
         """Uniform random actions: in the action box, [T, act_dim] float32 (continuous), or

@@ -189,6 +189,23 @@ class GymVectorTaskEnv(TaskEnv):
         (reply,) = self._run([t], "step", [action])
         return self._step_result(t, reply)
 
+    @property
+    def steps_tasks_together(self) -> bool:
+        """With async workers (one env per process, each seeded for its task)."""
+        return isinstance(self.backend, AsyncBackend)
+
+    def step_tasks(self, tasks: Sequence[int], actions: Sequence[Any]) -> list[StepResult]:
+        """`step_task` of each of the distinct ``tasks``, their workers stepping together."""
+        tasks = [self._check_task(t) for t in tasks]
+        if len(set(tasks)) != len(tasks):
+            raise ValueError(f"each task may step once per call, got tasks {tasks}")
+        data = [self._one_action(a) for a in actions]
+        never = [t for t in tasks if not self._ready[t]]
+        if never:
+            raise RuntimeError(f"call reset() or reset_task(t) first (tasks never reset: {never})")
+        replies = self._run(tasks, "step", data)
+        return [self._step_result(t, reply) for t, reply in zip(tasks, replies)]
+
     def pop_worker_restarts(self) -> list[str]:
         """The restarts since the last call, one line each (`TaskEnv.pop_worker_restarts`):
         "restarted the env worker of task '<name>' (index <t>): <cause> (on '<command>');

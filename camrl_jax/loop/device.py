@@ -217,9 +217,9 @@ class DeviceEnvLoop:
             yield touched
         self.env.env_state = shard_tasks(self.env.env_state, self.ctx.mesh)
 
-    def policy_on_task(self, policy: int, task: int, act_deterministic) -> tuple[float, int]:
-        """`HostEnvLoop.policy_on_task` (one task stepped from the host)."""
-        return self.host.policy_on_task(policy, task, act_deterministic)
+    def policies_on_tasks(self, directions, act_deterministic) -> list[tuple[float, int]]:
+        """`HostEnvLoop.policies_on_tasks` (the tasks stepped from the host, one by one)."""
+        return self.host.policies_on_tasks(directions, act_deterministic)
 
     def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
         """`episodes` deterministic-policy episodes of every task, on device, from their own

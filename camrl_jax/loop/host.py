@@ -120,11 +120,13 @@ class HostEnvLoop:
 
     def collect_task(self, t: int, num_steps: int, act) -> rb.Transition:
         """Step task `t`'s environment alone `num_steps` times with `act(state, t, obs, step)`:
-        host arrays `[n, ...]`."""
+        host arrays `[n, ...]`. The policies act from a copy on one device (`Policies.copy`:
+        a single observation costs far less there than on the task mesh)."""
         ctx, steps = self.ctx, []
+        policies = self.learner.policies.copy(self.learner.state, one_device=True)
         for _ in range(num_steps):
             obs = ctx.obs[t].copy()  # ctx.obs[t] is overwritten in place below
-            action = np.asarray(act(self.learner.state, t, obs, ctx.act_calls))
+            action = np.asarray(act(policies, t, obs, ctx.act_calls))
             ctx.act_calls += 1
             result = self.env.step_task(t, action)
             ctx.check_finite({"reward": result.reward, "action": action.sum()}, task=t)
@@ -178,40 +180,65 @@ class HostEnvLoop:
         return tuple(ctx.gather(r) for r in result)
 
     def policy_on_task(self, policy: int, task: int, act_deterministic) -> tuple[float, int]:
-        """Mean return of task `policy`'s deterministic policy (`act_deterministic(state,
-        policy, task, obs)`) on task `task`, episodes capped at `mutual_horizon` steps, acting
-        among `task`'s valid actions; and the steps taken. Leaves `task` mid-episode (run it in
-        `keep_training`).
+        """`policies_on_tasks` of the one direction `(policy, task)`."""
+        return self.policies_on_tasks([(policy, task)], act_deterministic)[0]
+
+    def policies_on_tasks(self, directions, act_deterministic) -> list[tuple[float, int]]:
+        """For each direction `(policy, task)`: the mean return of task `policy`'s deterministic
+        policy (`act_deterministic(state, policy, task, obs)`, the policies copied to one
+        device as in `collect_task`) over `mutual_episodes` episodes
+        on task `task`, each capped at `mutual_horizon` steps, acting among `task`'s valid
+        actions; and the steps taken. Leaves the tasks mid-episode (run it in `keep_training`).
+
+        With envs that step together (`TaskEnv.steps_tasks_together`: async workers),
+        directions on different tasks step together (`TaskEnv.step_tasks`) and those on one
+        task go one after another in the given order, so every env sees the resets, actions and
+        steps of running the directions one by one, and the results are the same; other envs
+        run the directions one by one.
 
         As in `camrl_jax.evaluate.evaluate`: a NaN or inf action, reward or observation (or
         return) raises `NonFiniteError` naming both tasks, so `p_ij` is never silently NaN
         ("not measured"); an episode cut short by a crashed env worker is discarded and run
         again (RuntimeError after more than `MAX_DISCARDED_EPISODES` of them)."""
-        ctx, env = self.ctx, self.env
-        c, returns, steps, discarded = ctx.cfg.camrl, [], 0, 0
-        names = (ctx.task_names[task],)
-        during = f"mutual evaluation (task '{ctx.task_names[policy]}''s policy on it)"
-        while len(returns) < c.mutual_episodes:
-            obs, total, crashed = env.reset_task(task), 0.0, False
-            restarts = env.worker_restart_counts()[task]  # a restart in the reset is fine
-            for _ in range(c.mutual_horizon):
-                action = np.asarray(act_deterministic(self.learner.state, policy, task, obs))
-                check_finite({"action": action}, names, during)
-                result = env.step_task(task, action)
-                values = {"reward": result.reward, "observation": result.next_obs}
-                check_finite(values, names, during)
-                total, obs, steps = total + float(result.reward), result.obs, steps + 1
-                crashed = env.worker_restart_counts()[task] > restarts
-                if crashed or bool(result.terminated) or bool(result.truncated):
-                    break
-            if crashed:
-                discarded += 1
-                if discarded > MAX_DISCARDED_EPISODES:
-                    raise too_many_crashes(names[0], "mutual evaluation")
-                continue
-            returns.append(total)
-        check_finite({"return": np.mean(returns)}, names, during)
-        return float(np.mean(returns)), steps
+        if not self.env.steps_tasks_together and len(directions) > 1:
+            return [self.policy_on_task(p, t, act_deterministic) for p, t in directions]
+        env, c, names = self.env, self.ctx.cfg.camrl, self.ctx.task_names
+        policies = self.learner.policies.copy(self.learner.state, one_device=True)
+        queues: dict[int, list[int]] = {}
+        for k, (_, task) in enumerate(directions):
+            queues.setdefault(task, []).append(k)
+        results: list = [None] * len(directions)
+        runs: dict[int, _MutualRun] = {}
+
+        def start_next(task: int) -> None:  # the task's next direction, or none left
+            if queues[task]:
+                k = queues[task].pop(0)
+                runs[task] = _MutualRun(k, *directions[k], names)
+                runs[task].start_episode(env)
+            else:
+                del runs[task]
+
+        for task in queues:
+            runs[task] = None
+            start_next(task)
+        while runs:
+            tasks = sorted(runs)
+            actions = []
+            for task in tasks:
+                run = runs[task]
+                action = np.asarray(act_deterministic(policies, run.policy, task, run.obs))
+                check_finite({"action": action}, (names[task],), run.during)
+                actions.append(action)
+            for task, result in zip(tasks, env.step_tasks(tasks, actions)):
+                run = runs[task]
+                if not run.record_step(env, result, c):
+                    continue
+                if len(run.returns) < c.mutual_episodes:
+                    run.start_episode(env)
+                    continue
+                results[run.k] = run.result()
+                start_next(task)
+        return results
 
     # --- checkpoints --------------------------------------------------------------------------
     def load_env_state(self, env_state) -> None:
@@ -220,3 +247,41 @@ class HostEnvLoop:
             self.ctx.restart_episodes()
         else:
             self.env.set_state(env_state)
+
+
+class _MutualRun:
+    """One direction of `HostEnvLoop.policies_on_tasks` in progress: direction `k`, task
+    `policy`'s policy on task `task`, its finished episodes' returns and its steps."""
+
+    def __init__(self, k: int, policy: int, task: int, names):
+        self.k, self.policy, self.task = k, policy, task
+        self.names = (names[task],)
+        self.during = f"mutual evaluation (task '{names[policy]}''s policy on it)"
+        self.returns, self.steps, self.discarded = [], 0, 0
+
+    def start_episode(self, env) -> None:
+        self.obs, self.total, self.length = env.reset_task(self.task), 0.0, 0
+        self.restarts = env.worker_restart_counts()[self.task]  # a restart in the reset is fine
+
+    def record_step(self, env, result, c) -> bool:
+        """Add one step's `result`; whether the episode ended (a crashed one is discarded)."""
+        values = {"reward": result.reward, "observation": result.next_obs}
+        check_finite(values, self.names, self.during)
+        self.total, self.obs = self.total + float(result.reward), result.obs
+        self.steps, self.length = self.steps + 1, self.length + 1
+        crashed = env.worker_restart_counts()[self.task] > self.restarts
+        ended = bool(result.terminated) or bool(result.truncated)
+        if not (crashed or ended or self.length >= c.mutual_horizon):
+            return False
+        if crashed:
+            self.discarded += 1
+            if self.discarded > MAX_DISCARDED_EPISODES:
+                raise too_many_crashes(self.names[0], "mutual evaluation")
+        else:
+            self.returns.append(self.total)
+        return True
+
+    def result(self) -> tuple[float, int]:
+        mean = np.mean(self.returns)
+        check_finite({"return": mean}, self.names, self.during)
+        return float(mean), self.steps
