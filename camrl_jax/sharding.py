@@ -167,6 +167,30 @@ def from_local_rows(tree, mesh: Mesh, num_tasks: int):
     )
 
 
+def task_block(tree, t: int):
+    """The rows of a `[T, ...]` tree split over the task mesh (`shard_tasks`) that live on the
+    device holding task `t`, as arrays on that device alone: `(block, row, device, put_back)`,
+    `row` = task `t`'s index in `block`, `put_back(new_block)` = the whole tree with that
+    block replaced (the other devices' shards as they were). A jitted call on the block runs
+    on that one device, leaving the others free. The block's buffers may be donated to the
+    call (`put_back` holds the other shards, not the donated arrays)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    shards = [sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0) for x in leaves]
+    per_device = leaves[0].shape[0] // len(shards[0])
+    k = t // per_device
+    others = [[s.data for s in leaf_shards] for leaf_shards in shards]
+    block = treedef.unflatten([leaf_shards[k].data for leaf_shards in shards])
+
+    def put_back(new_block):
+        rebuilt = []
+        for x, datas, new in zip(leaves, others, jax.tree.leaves(new_block), strict=True):
+            datas = [new if i == k else d for i, d in enumerate(datas)]
+            rebuilt.append(jax.make_array_from_single_device_arrays(x.shape, x.sharding, datas))
+        return treedef.unflatten(rebuilt)
+
+    return block, t - k * per_device, shards[0][k].device, put_back
+
+
 def local_rows(x) -> np.ndarray:
     """This process's rows of a `[T, ...]` array split over the task mesh, as a host array (the
     whole array in a one-process run)."""

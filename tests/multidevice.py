@@ -59,7 +59,8 @@ def sharded(out: str) -> None:
     from conftest import FakeTaskEnv
 
     from camrl_jax.checkpoint import Checkpointer, abstract
-    from camrl_jax.config import ConfigError
+    from camrl_jax.config import CAMRLConfig, ConfigError
+    from camrl_jax.sharding import shard_tasks, task_block, task_mesh
     from camrl_jax.train import NonFiniteError, make_trainer, train
 
     assert len(jax.devices()) == 4, jax.devices()
@@ -95,10 +96,23 @@ def sharded(out: str) -> None:
     assert_same_run((host_leaves(arrays["agents"]), records(cut)), runs[1], "resumed distral")
     assert [r["epoch"] for r in records(cut)] == [0, 1]
     reference.close()
-    # CAMRL's computations: a parallel and a curriculum epoch
+    # task_block: task 2's rows alone, on the device that holds them; put_back rebuilds
+    mesh = task_mesh(T, 4)
+    tree = shard_tasks({"x": np.arange(T * 3, dtype=np.float32).reshape(T, 3)}, mesh)
+    block, row, device, put_back = task_block(tree, 2)
+    assert row == 0 and device == mesh.devices[2] and block["x"].devices() == {device}
+    np.testing.assert_array_equal(block["x"], [[6, 7, 8]])
+    back = put_back({"x": block["x"] + 100})
+    assert back["x"].sharding == tree["x"].sharding
+    np.testing.assert_array_equal(
+        back["x"], np.asarray(tree["x"]) + 100 * (np.arange(T) == 2)[:, None]
+    )
+    # CAMRL's computations: a parallel and a curriculum epoch (each position's updates on the
+    # task's device), acting with the newest parameters
     runs = {}
     for devices in (4, 1):
-        trainer = make_trainer(config("camrl", devices=devices), FakeTaskEnv(num_tasks=T))
+        cfg = config("camrl", devices=devices, overlap=False)
+        trainer = make_trainer(cfg, FakeTaskEnv(num_tasks=T))
         assert trainer.mesh.devices.size == devices
         trainer.prefill()
         epochs = [trainer.train_epoch(epoch) for epoch in range(2)]
@@ -109,6 +123,22 @@ def sharded(out: str) -> None:
     # float noise in a near-zero gradient into up to lr-sized steps.
     assert_same_run(runs[4], runs[1], "camrl", atol=1e-4)
     assert [r["mode"] for r in runs[4][1]] == ["parallel", "curriculum"]
+    # OVERLAP=1 in a curriculum epoch: on 4 devices each chunk after a position's first acts,
+    # on another device, with the policies before the latest update, so the positions train
+    # otherwise than with OVERLAP=0. (On one device there is nothing to overlap: the fake-camrl
+    # reference case, OVERLAP=1, reproduces its record made acting with the newest policies.)
+    only = CAMRLConfig(warmup_epochs=0, always_curriculum=True, fw_iters=3)
+    positions = {}
+    for overlap in (True, False):
+        cfg = config("camrl", devices=4, overlap=overlap, camrl=only)
+        trainer = make_trainer(cfg, FakeTaskEnv(num_tasks=T))
+        trainer.prefill()
+        record = trainer.train_epoch(0)
+        assert record["mode"] == "curriculum"
+        positions[overlap] = [(p["task"], p["metrics"]) for p in record["positions"]]
+        trainer.close()
+    assert positions[True][0][0] == positions[False][0][0]  # the same first task
+    assert positions[True] != positions[False]
     # The default device count: all 4 for stacked agents, 1 for a shared network on the CPU.
     for algo, devices in (("sac", 4), ("mtsac", 1)):
         trainer = make_trainer(config(algo), FakeTaskEnv(num_tasks=T))

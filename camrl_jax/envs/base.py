@@ -103,12 +103,9 @@ class TaskEnv(abc.ABC):
     def step_task(self, t: int, action: np.ndarray) -> StepResult:
         """Step only task ``t`` with ``action`` [act_dim]; fields have no T axis (0-d scalars)."""
 
-    @property
-    def steps_tasks_together(self) -> bool:
-        """Whether `step_tasks` steps its tasks at once (envs in worker processes), and each
-        task's env draws its own randomness (so the order of other tasks' calls changes
-        nothing of it)."""
-        return False
+    steps_tasks_together: bool = False
+    """Whether `step_tasks` steps its tasks at once (envs in worker processes), each task's env
+    drawing its own randomness (so the order of other tasks' calls changes nothing of it)."""
 
     def step_tasks(self, tasks: Sequence[int], actions: Sequence[np.ndarray]) -> list[StepResult]:
         """Step the distinct tasks ``tasks`` (the others do not move), task ``tasks[k]`` with

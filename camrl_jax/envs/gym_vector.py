@@ -4,10 +4,10 @@
 an episode end the vector env returns the reset observation and puts the true final observation
 and info into ``info['final_obs']`` / ``info['final_info']``. It drives the envs through a
 `camrl_jax.envs.gym_backend.VectorBackend`: in-process (`camrl_jax.envs.gym_sync`) or through
-each env's worker process (`camrl_jax.envs.gym_async`); `step_task` steps one env only. Suites
-subclass it to check actions (`_batch_actions`, `_one_action`) and to name the info key of the
-success flag (`success_key`). `make_vector_env` builds a vector env that leaves no envs or
-worker processes behind when building fails.
+each env's worker process (`camrl_jax.envs.gym_async`); `step_task` steps one env, `step_tasks`
+several (async: together). Suites subclass it to check actions (`_batch_actions`,
+`_one_action`) and name the info key of the success flag (`success_key`). `make_vector_env`
+builds a vector env that leaves no envs or workers behind when building fails.
 
 `get_state` / `set_state` save and restore every env exactly (`camrl_jax.envs.snapshot`) where
 each env is the `SnapshotWrapper` of an env constructor from `snapshot.wrap_env_fn`.
@@ -121,6 +121,7 @@ class GymVectorTaskEnv(TaskEnv):
         self.task_names = tuple(task_names)
         backend = AsyncBackend if isinstance(vec, AsyncVectorEnv) else SyncBackend
         self.backend: VectorBackend = backend(vec, self.task_names)
+        self.steps_tasks_together = backend is AsyncBackend  # each worker seeded for its task
         self.num_tasks = vec.num_envs
         self.obs_dim = int(np.prod(vec.single_observation_space.shape))
         self.max_episode_steps = int(max_episode_steps)
@@ -177,32 +178,18 @@ class GymVectorTaskEnv(TaskEnv):
         return self._reset_obs(t, reply)
 
     def step_task(self, t: int, action: Any) -> StepResult:
-        """Step only task ``t`` with ``action``, auto-resetting (and restarting) like `step`.
-
-        Fields have no T axis: ``obs``/``next_obs`` [obs_dim], the rest 0-d arrays. Later full
-        `step` calls are unaffected.
-        """
-        t = self._check_task(t)
-        action = self._one_action(action)
-        if not self._ready[t]:
-            raise RuntimeError(f"call reset() or reset_task({t}) first")
-        (reply,) = self._run([t], "step", [action])
-        return self._step_result(t, reply)
-
-    @property
-    def steps_tasks_together(self) -> bool:
-        """With async workers (one env per process, each seeded for its task)."""
-        return isinstance(self.backend, AsyncBackend)
+        """Step only task ``t`` with ``action``, auto-resetting (and restarting) like `step`;
+        fields without the T axis (``obs``/``next_obs`` [obs_dim], the rest 0-d)."""
+        return self.step_tasks([t], [action])[0]
 
     def step_tasks(self, tasks: Sequence[int], actions: Sequence[Any]) -> list[StepResult]:
-        """`step_task` of each of the distinct ``tasks``, their workers stepping together."""
+        """`step_task` of each of the distinct ``tasks``, async workers stepping together."""
         tasks = [self._check_task(t) for t in tasks]
         if len(set(tasks)) != len(tasks):
             raise ValueError(f"each task may step once per call, got tasks {tasks}")
         data = [self._one_action(a) for a in actions]
-        never = [t for t in tasks if not self._ready[t]]
-        if never:
-            raise RuntimeError(f"call reset() or reset_task(t) first (tasks never reset: {never})")
+        for t in (t for t in tasks if not self._ready[t]):
+            raise RuntimeError(f"call reset() or reset_task({t}) first")
         replies = self._run(tasks, "step", data)
         return [self._step_result(t, reply) for t, reply in zip(tasks, replies)]
 

@@ -19,6 +19,7 @@ from camrl_jax import replay as rb
 from camrl_jax.errors import NonFiniteError
 from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, check_finite, evaluate, too_many_crashes
 from camrl_jax.loop.context import RunContext
+from camrl_jax.sharding import task_block
 
 
 class HostEnvLoop:
@@ -102,28 +103,67 @@ class HostEnvLoop:
     # --- one task alone (a curriculum position) -----------------------------------------------
     def train_task(self, t: int, task, omega_inputs) -> dict:
         """`K` env steps of task `t` only, in chunks of `update_every`, each followed by G
-        regularised updates of that task alone (`task`: CAMRL's `TaskTraining`)."""
-        ctx, chunks = self.ctx, []
-        for _ in range(ctx.cfg.steps_per_epoch // ctx.cfg.update_every):
-            batch = self.collect_task(t, ctx.cfg.update_every, task.act)
-            self.learner.replay = task.insert(self.learner.replay, t, batch)
+        regularised updates of that task alone (`task`: CAMRL's `TaskTraining`) on the one
+        device that holds task `t`'s rows (`task_block`), the others left free.
+
+        With `cfg.overlap` and another device to act on (a second mesh device or the acting
+        device), each chunk after the first acts there with the policies before the latest
+        update while that update runs, as in parallel epochs (its metrics are checked after
+        the next chunk's env steps). On one device acting would wait for the update, so there
+        is nothing to overlap: every chunk acts with the newest policies, as with
+        `overlap=False`."""
+        ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
+        device = task_block(learner.state, t)[2]
+        acting = self._acting_device(device)
+        overlap = cfg.overlap and acting != device
+        policies = learner.policies.copy(learner.state, device=acting)
+        chunks, pending = [], None
+        for _ in range(cfg.steps_per_epoch // cfg.update_every):
+            batch = self.collect_task(t, cfg.update_every, task.act, policies)
+            if pending is not None:
+                chunks.append(self._task_metrics(pending, t))
+            replay, row, device, put_replay = task_block(learner.replay, t)
+            replay = task.insert(replay, row, jax.device_put(batch, device))
+            learner.replay = put_replay(replay)
+            agents, row, device, put_agents = task_block(learner.state, t)
+            inputs = jax.device_put(omega_inputs, device)
+            if overlap:  # the next chunk acts with the policies before this update
+                policies = learner.policies.copy(learner.state, device=acting)
             key = jax.random.fold_in(ctx.update_key, ctx.update_calls)
-            self.learner.state, metrics = task.step(
-                self.learner.state, self.learner.replay, t, key, omega_inputs
-            )
+            agents, metrics = task.step(agents, replay, row, key, inputs)
+            learner.state = put_agents(agents)
             ctx.update_calls += 1
-            metrics = jax.device_get(metrics)
-            ctx.check_finite(metrics, task=t)
-            chunks.append(metrics)
-            ctx.advance_progress(ctx.cfg.update_every)
+            if overlap:
+                pending = metrics
+            else:
+                chunks.append(self._task_metrics(metrics, t))
+                policies = learner.policies.copy(learner.state, device=acting)
+            ctx.advance_progress(cfg.update_every)
+        if pending is not None:
+            chunks.append(self._task_metrics(pending, t))
         return {k: float(np.mean([m[k] for m in chunks])) for k in chunks[0]}
 
-    def collect_task(self, t: int, num_steps: int, act) -> rb.Transition:
-        """Step task `t`'s environment alone `num_steps` times with `act(state, t, obs, step)`:
-        host arrays `[n, ...]`. The policies act from a copy on one device (`Policies.copy`:
-        a single observation costs far less there than on the task mesh)."""
+    def _acting_device(self, device):
+        """Where a curriculum position acts while task updates run on `device`: the acting
+        device, else another device of the mesh, else `device` itself."""
+        if self.learner.policies.device is not None:
+            return self.learner.policies.device
+        others = [d for d in self.ctx.mesh.devices.flat if d != device]
+        return others[0] if others else device
+
+    def _task_metrics(self, metrics, t: int) -> dict:
+        metrics = jax.device_get(metrics)
+        self.ctx.check_finite(metrics, task=t)
+        return metrics
+
+    def collect_task(self, t: int, num_steps: int, act, policies=None) -> rb.Transition:
+        """Step task `t`'s environment alone `num_steps` times with `act(policies, t, obs,
+        step)`: host arrays `[n, ...]`. `policies`: by default a copy of the current ones on one
+        device (`Policies.copy`: a single observation costs far less there than on the task
+        mesh)."""
         ctx, steps = self.ctx, []
-        policies = self.learner.policies.copy(self.learner.state, one_device=True)
+        if policies is None:
+            policies = self.learner.policies.copy(self.learner.state, one_device=True)
         for _ in range(num_steps):
             obs = ctx.obs[t].copy()  # ctx.obs[t] is overwritten in place below
             action = np.asarray(act(policies, t, obs, ctx.act_calls))
