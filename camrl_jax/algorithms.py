@@ -35,7 +35,7 @@ class Algorithm(NamedTuple):
     learner: str = "replay"  # "replay": an Agent fed from the replay buffer; "rollout": AC
     schedule: str = "parallel"  # "parallel": every epoch trains all tasks; "camrl": Algorithm 1
     shared_network: bool = False  # one network for all tasks (replicated on the task mesh)
-    multi_process: bool = True  # a multi-process run supports it (camrl/ac: one process)
+    multi_process: bool = True  # a multi-process run supports it (ac: one process)
 
 
 def env_sac(cfg: TrainConfig, env: TaskEnv, regulariser=None) -> SAC:
@@ -91,7 +91,7 @@ def _shared_sac(cfg: TrainConfig, env: TaskEnv, num_tasks: int) -> Agent:
 
 _SHARED = dict(make=_shared_sac, shared_network=True)
 ALGORITHMS: dict[str, Algorithm] = {
-    "camrl": Algorithm(_stacked_sac, schedule="camrl", multi_process=False),
+    "camrl": Algorithm(_stacked_sac, schedule="camrl"),
     "sac": Algorithm(_stacked_sac),
     "ac": Algorithm(_ac, learner="rollout", multi_process=False),
     "mtsac": Algorithm(**_SHARED),

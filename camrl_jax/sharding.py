@@ -173,11 +173,16 @@ def task_block(tree, t: int):
     `row` = task `t`'s index in `block`, `put_back(new_block)` = the whole tree with that
     block replaced (the other devices' shards as they were). A jitted call on the block runs
     on that one device, leaving the others free. The block's buffers may be donated to the
-    call (`put_back` holds the other shards, not the donated arrays)."""
+    call (`put_back` holds the other shards, not the donated arrays). With several processes,
+    only the process whose devices hold task `t` can take its block (ValueError elsewhere)."""
     leaves, treedef = jax.tree.flatten(tree)
-    shards = [sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0) for x in leaves]
-    per_device = leaves[0].shape[0] // len(shards[0])
-    k = t // per_device
+    num_tasks = leaves[0].shape[0]
+    rows = lambda s: range(*s.index[0].indices(num_tasks))
+    shards = [sorted(x.addressable_shards, key=lambda s: rows(s).start) for x in leaves]
+    ks = [i for i, s in enumerate(shards[0]) if t in rows(s)]
+    if not ks:
+        raise ValueError(f"task {t} does not live on this process's devices")
+    k = ks[0]
     others = [[s.data for s in leaf_shards] for leaf_shards in shards]
     block = treedef.unflatten([leaf_shards[k].data for leaf_shards in shards])
 
@@ -188,7 +193,7 @@ def task_block(tree, t: int):
             rebuilt.append(jax.make_array_from_single_device_arrays(x.shape, x.sharding, datas))
         return treedef.unflatten(rebuilt)
 
-    return block, t - k * per_device, shards[0][k].device, put_back
+    return block, t - rows(shards[0][k]).start, shards[0][k].device, put_back
 
 
 def local_rows(x) -> np.ndarray:

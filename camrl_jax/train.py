@@ -35,6 +35,7 @@ from camrl_jax.loop.context import RunContext, suite_of
 from camrl_jax.loop.device import DeviceEnvLoop
 from camrl_jax.loop.host import HostEnvLoop
 from camrl_jax.loop.learner import ReplayLearner, RolloutLearner
+from camrl_jax.loop.positions import make_positions
 from camrl_jax.loop.recorder import Recorder
 from camrl_jax.loop.schedule import ParallelSchedule
 from camrl_jax.run_dir import (
@@ -83,7 +84,8 @@ class Trainer:
             self.loop = (DeviceEnvLoop if on_device else HostEnvLoop)(ctx, self.learner)
             if row.schedule == "camrl":
                 make_sac = lambda regulariser: env_sac(cfg, ctx.env, regulariser)
-                self.schedule = CAMRLSchedule(ctx, self.learner, self.loop, make_sac)
+                positions = make_positions(ctx, self.learner, self.loop)
+                self.schedule = CAMRLSchedule(ctx, self.learner, self.loop, positions, make_sac)
             else:
                 self.schedule = ParallelSchedule(self.loop)
         except Exception:

@@ -65,11 +65,11 @@ def bench_epochs(args, env=None, **changes) -> dict:
     ).replace(**changes)
     trainer = Trainer(cfg, env)
     try:
-        schedule, loop, timer = trainer.schedule, trainer.loop, PartTimer()
+        schedule, timer = trainer.schedule, PartTimer()
         timer.wrap(schedule, "mutual_evaluation", "mutual_eval_s")
         timer.wrap(schedule, "_position", "position_s", block=True)
-        timer.wrap(loop, "collect_task", "task_collect_s")
-        timer.wrap(loop, "train_task", "train_task_s")
+        timer.wrap(schedule.positions, "collect_task", "task_collect_s")
+        timer.wrap(schedule.positions, "train_task", "train_task_s")
         trainer.prefill()
         mode = {"curriculum": False}
         schedule.curriculum = lambda epoch, i_mul: mode["curriculum"]

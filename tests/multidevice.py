@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 T = 4  # tasks: 4 devices or 2 processes hold 1 or 2 each
-ALGOS_ACROSS_PROCESSES = ("distral",)
+ALGOS_ACROSS_PROCESSES = ("distral", "camrl")
 
 
 def config(algo: str, **changes):
@@ -173,8 +173,10 @@ def assert_same_run(a, b, what: str, atol: float = 1e-5) -> None:
 
 def run(out: str, process_id: int | None = None, processes: int = 1, port: int = 0) -> None:
     """Train Distral (per-task learners split over the devices, `pi_0` replicated: its gradient
-    is reduced across the processes) on 4 fake tasks into `out/<algo>`, save the final
-    parameters as `out/<algo>.npz` (process 0). Several processes each step their own 2 tasks."""
+    is reduced across the processes) and CAMRL (a parallel and a curriculum epoch: each
+    position on the process of its task, mutual evaluation) on 4 fake tasks into `out/<algo>`,
+    save the final parameters as `out/<algo>.npz` (process 0). Several processes each step
+    their own 2 tasks."""
     from conftest import FakeTaskEnv
 
     from camrl_jax import distributed
@@ -184,7 +186,10 @@ def run(out: str, process_id: int | None = None, processes: int = 1, port: int =
     from camrl_jax.train import Trainer
 
     for algo in ALGOS_ACROSS_PROCESSES:
-        cfg = config(algo, out=str(Path(out) / algo), epochs=2)
+        # CAMRL with OVERLAP=0: a curriculum position overlaps acting and updates only where its
+        # process has a second device, which one process over 2 devices has and each of 2 has not
+        overlap = algo != "camrl"
+        cfg = config(algo, out=str(Path(out) / algo), epochs=2, overlap=overlap)
         env = FakeTaskEnv(num_tasks=T, tasks=distributed.process_task_slice(T))
         trainer = Trainer(cfg, env)
         assert trainer.mesh.devices.size == 2 and trainer.env.num_tasks == T // processes

@@ -88,7 +88,7 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
         assert running == before[2]
         # one task's transitions (3 steps, before its time limit) chain obs to next_obs, and
         # its current observation moves on
-        batch = trainer.loop.collect_task(1, 3, trainer.schedule.task.act)
+        batch = trainer.schedule.positions.collect_task(1, 3, trainer.schedule.task.act)
         assert batch.obs.shape == (3, 5) and batch.action.shape == (3, 2)
         np.testing.assert_allclose(batch.next_obs[:-1], batch.obs[1:])
         assert not np.allclose(batch.obs[0], batch.obs[1])

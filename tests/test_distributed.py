@@ -22,7 +22,7 @@ def test_a_multi_process_run_needs_out(two_processes):
 
 @pytest.mark.parametrize(
     ("tasks", "algo"),
-    [("mt3", "camrl"), ("mt3", "ac"), ("cheetah-vel", "sac"), ("minigrid9", "sac")],
+    [("mt3", "ac"), ("cheetah-vel", "sac"), ("cheetah-vel", "camrl"), ("minigrid9", "sac")],
 )
 def test_a_multi_process_run_refuses_what_it_cannot_split(two_processes, tmp_path, tasks, algo):
     """Refused before any environment is built (no env is given, none may be made)."""
@@ -31,5 +31,5 @@ def test_a_multi_process_run_refuses_what_it_cannot_split(two_processes, tmp_pat
     )
     with pytest.raises(ConfigError, match="multi-process run supports the algorithms") as exc:
         train(cfg.replace(curriculum="none"))
-    for word in ("sac", "mtsac", "metaworld", "atari", "one process"):
+    for word in ("sac", "camrl", "mtsac", "metaworld", "atari", "one process"):
         assert word in str(exc.value)

@@ -406,11 +406,11 @@ def test_a_mutual_evaluation_episode_cut_short_by_a_crash_is_run_again():
     env = CrashingFakeEnv(horizon=4)
     config = camrl_config(Path("unused"), mutual_episodes=2, mutual_horizon=10)
     trainer = Trainer(config, env=env)
-    act = trainer.schedule._act_deterministic
-    p, steps = trainer.loop.policy_on_task(0, 2, act)  # deterministic: every episode the same
+    act, positions = trainer.schedule._act_deterministic, trainer.schedule.positions
+    p, steps = positions.policies_on_tasks([(0, 2)], act)[0]  # deterministic: all episodes alike
     assert steps == 2 * 4
     env.crash_in = 2  # the 2nd step of the first episode
-    p_crashed, steps_crashed = trainer.loop.policy_on_task(0, 2, act)
+    p_crashed, steps_crashed = positions.policies_on_tasks([(0, 2)], act)[0]
     assert env.restarts.tolist() == [0, 0, 1]
     assert p_crashed == p  # not (its 1st step's reward + 0 + a whole episode's) / 2
     assert steps_crashed == 2 + 2 * 4
@@ -440,11 +440,11 @@ def test_mutual_evaluation_steps_the_tasks_together_and_measures_what_one_by_one
     for together in (False, True):
         env = TogetherFakeEnv(horizon=4) if together else CrashingFakeEnv(horizon=4)
         trainer = Trainer(config, env=env)
-        act = trainer.schedule._act_deterministic
+        act, positions = trainer.schedule._act_deterministic, trainer.schedule.positions
         with trainer.loop.keep_training():
-            results[together] = trainer.loop.policies_on_tasks(directions, act)
+            results[together] = positions.policies_on_tasks(directions, act)
             env.crash_in = 3
-            results[together, "crash"] = trainer.loop.policies_on_tasks(directions, act)
+            results[together, "crash"] = positions.policies_on_tasks(directions, act)
         assert env.restarts.sum() == 1
     assert results[True] == results[False]
     assert [n for _, n in results[True]] == [2 * 4] * 5  # the env's horizon of 4 ends each

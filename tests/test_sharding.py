@@ -74,7 +74,9 @@ def _records(path: Path) -> list[dict]:
 def test_two_processes_train_the_same_parameters_as_one(tmp_path):
     """2 processes on 127.0.0.1 (gloo), each stepping 2 of the 4 tasks, train exactly the
     parameters, metrics and evaluations of one process over 2 devices (Distral: per-task
-    learners split, the shared `pi_0` reduced across the processes); process 0 alone writes."""
+    learners split, the shared `pi_0` reduced across the processes; CAMRL: a curriculum epoch
+    whose positions train on their task's process, and mutual evaluation across the
+    processes); process 0 alone writes."""
     one, two = tmp_path / "one", tmp_path / "two"
     port = _free_port()
     pipes = dict(stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -100,6 +102,9 @@ def test_two_processes_train_the_same_parameters_as_one(tmp_path):
         assert _records(one / algo / "metrics.jsonl") == _records(two / algo / "metrics.jsonl")
         assert (two / algo / "results.csv").read_text() == (one / algo / "results.csv").read_text()
         assert (two / algo / "checkpoints" / "2" / "commit_success.txt").exists()
+    camrl = _records(two / "camrl" / "metrics.jsonl")
+    assert [r["mode"] for r in camrl] == ["parallel", "curriculum"]
+    assert sorted(camrl[1]["order"]) == [0, 1, 2, 3] and all(r["mutual_pairs"] for r in camrl)
 
 
 def test_device_counts_that_do_not_fit_are_refused():

@@ -10,8 +10,11 @@ environment steps) with the loss `L + kappa * Omega_t`. Every epoch ends with th
 the epoch's record.
 
 The schedule drives any env loop of `camrl_jax.loop` (host-stepped or on device) through its
-`parallel_epoch`, `train_task`, `keep_training` and `policies_on_tasks`, and reads and writes the
-learner's `state` and `replay`; it imports neither the loop nor the environments.
+`parallel_epoch` and `keep_training`, and the loop's CAMRL stepping (`camrl_jax.loop.positions`)
+through `train_task`, `policies_on_tasks` and `episode_means`; it reads the learner's `state`
+and `replay` and imports neither the loop nor the environments. With several processes every
+process runs the schedule alike: the jitted steps are global (`B` and the histories
+replicated), and what one process measures the positions gather.
 """
 
 from __future__ import annotations
@@ -22,7 +25,6 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
 
 from camrl_jax import replay as rb
 from camrl_jax.camrl.curriculum import (
@@ -35,7 +37,9 @@ from camrl_jax.camrl.curriculum import (
 from camrl_jax.camrl.indicator import choose_mode, indicator_terms, update_indicator
 from camrl_jax.camrl.prior import load_prior
 from camrl_jax.checkpoint import rng_state, set_rng_state
+from camrl_jax.distributed import fetch
 from camrl_jax.sac import SAC
+from camrl_jax.sharding import replicate
 
 
 class TaskTraining(NamedTuple):
@@ -53,17 +57,18 @@ class TaskTraining(NamedTuple):
 
 class CAMRLSchedule:
     """`ALGO=camrl`'s epochs over `loop` (module docstring). `make_sac(regulariser)` builds the
-    run's single-task SAC functions (None: plain SAC) for the env's spaces."""
+    run's single-task SAC functions (None: plain SAC) for the env's spaces; `positions` steps
+    one task (`camrl_jax.loop.positions`)."""
 
     kind = "camrl"
 
-    def __init__(self, ctx, learner, loop, make_sac: Callable[..., SAC]):
+    def __init__(self, ctx, learner, loop, positions, make_sac: Callable[..., SAC]):
         cfg, c, num_tasks = ctx.cfg, ctx.cfg.camrl, ctx.num_tasks
         self.ctx, self.learner, self.loop, self.cfg = ctx, learner, loop, c
+        self.positions = positions
         # Replicated on the task mesh, so that jitted outputs and inputs keep one sharding and
         # the position step compiles once (its trace guard checks this).
-        self._replicated = NamedSharding(ctx.mesh, PartitionSpec())
-        self.camrl = jax.device_put(init_camrl_state(num_tasks), self._replicated)  # line 2
+        self.camrl = replicate(init_camrl_state(num_tasks), ctx.mesh)  # line 2
         self.prior = jnp.asarray(
             load_prior(c.prior, ctx.task_names) if c.prior else np.zeros(num_tasks, np.float32)
         )
@@ -101,8 +106,10 @@ class CAMRLSchedule:
         """One epoch `n = epoch` of Algorithm 1 (lines 3-15), then mutual evaluation."""
         c = self.cfg
         # line 7: I_mul from the histories up to the last epoch (empty at epoch 0: z = 0)
-        i_mul, terms = self._indicator(
-            self.camrl.indicator, epoch, self.policy_loss, self.last_return, a=c.a, b=c.b, c=c.c
+        i_mul, terms = fetch(
+            self._indicator(
+                self.camrl.indicator, epoch, self.policy_loss, self.last_return, a=c.a, b=c.b, c=c.c
+            )
         )
         record = {"i_mul": float(i_mul), "i_mul_terms": [float(x) for x in terms]}
         record.update(
@@ -114,7 +121,7 @@ class CAMRLSchedule:
             indicator=self._record(self.camrl.indicator, self.policy_loss, self.last_return)
         )
         record.update(self.mutual_evaluation())
-        record["transfer"] = np.asarray(self.camrl.transfer)
+        record["transfer"] = fetch(self.camrl.transfer)
         return record
 
     def curriculum(self, epoch: int, i_mul) -> bool:
@@ -145,16 +152,16 @@ class CAMRLSchedule:
                 jnp.asarray(~trained),
                 states,
             )
-            rec = jax.device_get(rec)
+            rec = fetch(rec)
             t = int(rec.task)
-            metrics = self.loop.train_task(t, self.task, omega_inputs)  # line 14
+            metrics = self.positions.train_task(t, self.task, omega_inputs)  # line 14
             trained[t] = True
             self.policy_loss[t] = metrics["actor_loss"]
             positions.append({"task": t, **rec._asdict(), "metrics": metrics})
             for k, v in metrics.items():
                 per_task.setdefault(k, np.full(num_tasks, np.nan))[t] = v
         ctx.env_steps += ctx.cfg.steps_per_epoch
-        train_return, train_success = ctx.stats.means()
+        train_return, train_success = self.positions.episode_means()
         return {
             "mode": "curriculum",
             "order": [p["task"] for p in positions],
@@ -180,7 +187,7 @@ class CAMRLSchedule:
         c, num_tasks = self.cfg, self.ctx.num_tasks
         if num_tasks < 2 or c.mutual_pairs == 0:
             return {}
-        performance, steps = np.asarray(self.camrl.performance).copy(), 0
+        performance, steps = np.array(fetch(self.camrl.performance)), 0
         pairs = [
             [int(x) for x in self.mutual_rng.choice(num_tasks, 2, replace=False)]
             for _ in range(c.mutual_pairs)
@@ -188,12 +195,11 @@ class CAMRLSchedule:
         directions = [d for i, j in pairs for d in ((i, j), (j, i))]
         with self.loop.keep_training() as touched:
             touched.update(t for pair in pairs for t in pair)
-            results = self.loop.policies_on_tasks(directions, self._act_deterministic)
+            results = self.positions.policies_on_tasks(directions, self._act_deterministic)
         for (policy, task), (p, n) in zip(directions, results, strict=True):
             performance[policy, task] = p
             steps += n
-        performance = jax.device_put(jnp.asarray(performance), self._replicated)
-        self.camrl = self.camrl.replace(performance=performance)
+        self.camrl = self.camrl.replace(performance=replicate(performance, self.ctx.mesh))
         return {"mutual_pairs": pairs, "mutual_eval_steps": steps, "performance": performance}
 
     # --- checkpoints --------------------------------------------------------------------------

@@ -4,8 +4,8 @@ one jitted call per epoch (DESIGN.md, performance design).
 The host loop (`camrl_jax.loop.host`) runs each env step as its own Python iteration. Here a
 parallel epoch is a `lax.scan` over its `steps_per_epoch / update_every` chunks, each a
 `lax.scan` over `update_every` env steps of all tasks, then one insertion and the `G` vmapped
-updates; a curriculum position's `K` steps of one task are the same with the single-task step
-and update. Evaluation runs on device too; mutual evaluation steps one task from the host.
+updates (a curriculum position's `K` steps of one task: `camrl_jax.loop.positions`). Evaluation
+runs on device too.
 
 The random streams are the host loop's: action keys `fold_in(act_key, act_calls)` (split over
 the tasks in parallel mode), update keys `fold_in(update_key, update_calls)`, and the env's own
@@ -37,7 +37,7 @@ class DeviceEnvLoop:
 
     def __init__(self, ctx: RunContext, learner: ReplayLearner):
         self.ctx, self.learner = ctx, learner
-        self.host = HostEnvLoop(ctx, learner)  # mutual evaluation steps one task from the host
+        self.host = HostEnvLoop(ctx, learner)  # mutual evaluation steps tasks from the host
         self.device_env = self.env.device_env
         # The env state is stacked [T, ...] like the agents: split it over the same task mesh,
         # so that each device steps the environments of its own tasks.
@@ -46,7 +46,6 @@ class DeviceEnvLoop:
         self._epoch = jax.jit(self._epoch_impl, donate_argnums=(0, 1, 2))
         self._prefill_chunk = jax.jit(self._random_chunk, donate_argnums=(0, 1))
         self._evaluate = jax.jit(self._evaluate_impl, static_argnums=2)
-        self._train_task = None  # built by the first `train_task` (CAMRL)
 
     env = property(lambda self: self.ctx.env)
 
@@ -61,7 +60,7 @@ class DeviceEnvLoop:
             new_state, out = self.device_env.step(env_state, action)
             terminal = out.terminated.astype(jnp.float32)
             transition = rb.Transition(env_state.obs, action, out.reward, out.next_obs, terminal)
-            return new_state, (transition, _step_record(out, action))
+            return new_state, (transition, step_record(out, action))
 
         n = ctx.cfg.update_every
         env_state, (transitions, record) = jax.lax.scan(body, env_state, jnp.arange(n))
@@ -93,7 +92,7 @@ class DeviceEnvLoop:
             new_state, out = self.device_env.step(env_state, action)
             terminal = out.terminated.astype(jnp.float32)
             transition = rb.Transition(env_state.obs, action, out.reward, out.next_obs, terminal)
-            return new_state, (transition, _step_record(out, action))
+            return new_state, (transition, step_record(out, action))
 
         keys = jax.random.split(key, self.ctx.cfg.update_every)
         env_state, (transitions, record) = jax.lax.scan(body, env_state, keys)
@@ -145,70 +144,6 @@ class DeviceEnvLoop:
             ctx.stats.add(record["reward"][i], record["success"][i], record["done"][i])
             ctx.env_steps += 1
 
-    # --- one task alone (a curriculum position) -----------------------------------------------
-    def _make_train_task(self, task):
-        cfg, ctx, sac = self.ctx.cfg, self.ctx, task.sac
-        n, chunks = cfg.update_every, cfg.steps_per_epoch // cfg.update_every
-        step_one, task_update = self.device_env.step_one, task.update
-
-        def train_task(state, replay, env_state, t, omega_inputs, act_calls, update_calls):
-            def chunk(carry, c):
-                state, replay, env_state = carry
-                one = jax.tree.map(lambda x: x[t], env_state)
-                actor = jax.tree.map(lambda x: x[t], state.actor_params)
-
-                def body(one, i):
-                    key = jax.random.fold_in(ctx.act_key, act_calls + c * n + i)
-                    action = sac.act(actor, one.obs, key, state.action_mask[t])
-                    new, out = step_one(one, t, action)
-                    terminal = out.terminated.astype(jnp.float32)
-                    transition = rb.Transition(one.obs, action, out.reward, out.next_obs, terminal)
-                    return new, (transition, _step_record(out, action))
-
-                one, (transitions, record) = jax.lax.scan(body, one, jnp.arange(n))
-                env_state = jax.tree.map(lambda xs, x: xs.at[t].set(x), env_state, one)
-                replay = rb.insert_task(replay, t, transitions)
-                key = jax.random.fold_in(ctx.update_key, update_calls + c)
-                state, metrics = task_update(state, replay, t, key, omega_inputs)
-                return (state, replay, env_state), (metrics, record)
-
-            carry, (metrics, record) = jax.lax.scan(
-                chunk, (state, replay, env_state), jnp.arange(chunks)
-            )
-            return *carry, metrics, record
-
-        return jax.jit(train_task, donate_argnums=(0, 1, 2))
-
-    def train_task(self, t: int, task, omega_inputs) -> dict:
-        """`K` env steps of task `t` only and its regularised updates (`task`: CAMRL's
-        `TaskTraining`), in one jitted call."""
-        ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
-        if self._train_task is None:
-            self._train_task = self._make_train_task(task)
-        learner.state, learner.replay, self.env.env_state, metrics, record = self._train_task(
-            learner.state,
-            learner.replay,
-            self.env.env_state,
-            np.int32(t),
-            omega_inputs,
-            ctx.act_calls,
-            ctx.update_calls,
-        )
-        ctx.act_calls += cfg.steps_per_epoch
-        ctx.update_calls += cfg.steps_per_epoch // cfg.update_every
-        metrics = jax.device_get(metrics)  # [chunks]
-        ctx.check_finite({k: np.asarray(v).reshape(-1) for k, v in metrics.items()}, task=t)
-        record = jax.device_get(record)  # [chunks, n] scalars of task t
-        fields = ("reward", "success", "done", "obs", "action")
-        for reward, success, done, obs, action in zip(
-            *(np.asarray(record[k]).reshape(-1) for k in fields)
-        ):
-            ctx.check_finite({"action": action, "reward": reward, "observation": obs}, task=t)
-            ctx.stats.add_task(t, float(reward), float(success), bool(done))
-        ctx.obs[t] = np.asarray(self.env.env_state.obs[t])
-        ctx.advance_progress(cfg.steps_per_epoch)
-        return {k: float(np.mean(v)) for k, v in metrics.items()}
-
     # --- evaluations --------------------------------------------------------------------------
     @contextlib.contextmanager
     def keep_training(self):
@@ -216,10 +151,6 @@ class DeviceEnvLoop:
         with self.host.keep_training() as touched:
             yield touched
         self.env.env_state = shard_tasks(self.env.env_state, self.ctx.mesh)
-
-    def policies_on_tasks(self, directions, act_deterministic) -> list[tuple[float, int]]:
-        """`HostEnvLoop.policies_on_tasks` (the tasks stepped from the host, one by one)."""
-        return self.host.policies_on_tasks(directions, act_deterministic)
 
     def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
         """`episodes` deterministic-policy episodes of every task, on device, from their own
@@ -291,7 +222,7 @@ def _finite_rows(x):
     return jnp.isfinite(x).reshape(x.shape[0], -1).all(axis=1)
 
 
-def _step_record(out, action) -> dict:
+def step_record(out, action) -> dict:
     """What the host needs of one step of all tasks: `[T]` each."""
     return {
         "reward": out.reward,
