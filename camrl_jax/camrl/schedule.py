@@ -11,7 +11,7 @@ the epoch's record.
 
 The schedule drives any env loop of `camrl_jax.loop` (host-stepped or on device) through its
 `parallel_epoch` and `keep_training`, and the loop's CAMRL stepping (`camrl_jax.loop.positions`)
-through `train_task`, `policies_on_tasks` and `episode_means`; it reads the learner's `state`
+through `train_task` and `policies_on_tasks`; it reads the learner's `state`
 and `replay` and imports neither the loop nor the environments. With several processes every
 process runs the schedule alike: the jitted steps are global (`B` and the histories
 replicated), and what one process measures the positions gather.
@@ -161,7 +161,7 @@ class CAMRLSchedule:
             for k, v in metrics.items():
                 per_task.setdefault(k, np.full(num_tasks, np.nan))[t] = v
         ctx.env_steps += ctx.cfg.steps_per_epoch
-        train_return, train_success = self.positions.episode_means()
+        train_return, train_success = ctx.episode_means()
         return {
             "mode": "curriculum",
             "order": [p["task"] for p in positions],

@@ -103,6 +103,14 @@ class RunContext:
         """Every process's rows `[T_local, ...]` of a per-task host array, as `[T, ...]`."""
         return distributed.gather_tasks(rows) if self.processes > 1 else np.asarray(rows)
 
+    def local_index(self, t: int) -> int | None:
+        """Task `t`'s index among this process's tasks, None if another process owns it."""
+        return t - self.local.start if self.local.start <= t < self.local.stop else None
+
+    def episode_means(self) -> tuple[np.ndarray, np.ndarray]:
+        """`EpisodeStats.means` of all T tasks (gathered from every process)."""
+        return tuple(self.gather(m) for m in self.stats.means())
+
     def all_rows(self, rows: np.ndarray) -> np.ndarray:
         """`[T, ...]` with this process's rows `[T_local, ...]` in place, zeros elsewhere (the
         policies act on every row; only this process's actions are used)."""

@@ -85,17 +85,13 @@ class HostEnvLoop:
         chunks = [learner.train_chunk(self) for _ in range(num_chunks)]
         chunks = [c for c in (*chunks, learner.fetch_updates()) if c is not None]
         metrics = {k: np.mean([c[k] for c in chunks], axis=0) for k in chunks[0]}
-        train_return, train_success = self.episode_means()
+        train_return, train_success = ctx.episode_means()
         return {
             "mode": "parallel",
             "train_return": train_return,
             "train_success": train_success,
             **metrics,
         }
-
-    def episode_means(self) -> tuple[np.ndarray, np.ndarray]:
-        """`EpisodeStats.means` of all T tasks (gathered from every process)."""
-        return tuple(self.ctx.gather(m) for m in self.ctx.stats.means())
 
     # --- evaluations --------------------------------------------------------------------------
     @contextlib.contextmanager
@@ -111,8 +107,8 @@ class HostEnvLoop:
         if training is not None:
             self.env.set_state(training)
         else:
-            local = self.ctx.local
-            for task in sorted(t - local.start for t in touched if local.start <= t < local.stop):
+            mine = (self.ctx.local_index(t) for t in touched)
+            for task in sorted(t for t in mine if t is not None):
                 self.ctx.obs[task] = self.env.reset_task(task)
                 self.ctx.stats.discard_task(task)
 

@@ -50,16 +50,16 @@ class Policies:
         """Act with `state`'s policies from now on (`copy`)."""
         self.acting = self.copy(state)
 
-    def copy(self, state, one_device: bool = False, device=None):
+    def copy(self, state, one_device: bool = False):
         """`state`'s `acting_view` (all T tasks: with several processes, gathered from every
-        process) on `device`, else on the acting device; without one, on this process's first
-        device if there are several processes or `one_device`, else left on the task mesh. (On
-        host devices a policy split over the mesh costs more than it computes: MT10 on 2 CPU
-        devices, 1.36 ms a step against 0.05 ms on one.)"""
+        process) on the acting device; without one, on this process's first device if there
+        are several processes or `one_device`, else left on the task mesh. (On host devices a
+        policy split over the mesh costs more than it computes: MT10 on 2 CPU devices, 1.36 ms
+        a step against 0.05 ms on one.)"""
         view = self.agent.acting_view(state)
         if self.ctx.processes > 1:
             view = distributed.fetch(view)
-        device = device or self.device
+        device = self.device
         if device is None and (self.ctx.processes > 1 or one_device):
             device = jax.local_devices()[0]
         return view if device is None else jax.device_put(view, device)

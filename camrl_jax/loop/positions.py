@@ -48,15 +48,6 @@ class HostPositions:
 
     env = property(lambda self: self.ctx.env)
 
-    def local_task(self, t: int) -> int | None:
-        """Task `t`'s index among this process's tasks, None if another process owns it."""
-        local = self.ctx.local
-        return t - local.start if local.start <= t < local.stop else None
-
-    def episode_means(self) -> tuple[np.ndarray, np.ndarray]:
-        """`EpisodeStats.means` of all T tasks (gathered from every process)."""
-        return tuple(self.ctx.gather(m) for m in self.ctx.stats.means())
-
     # --- a curriculum position ----------------------------------------------------------------
     def train_task(self, t: int, task, omega_inputs) -> dict:
         """`K` env steps of task `t` only, in chunks of `update_every`, each followed by G
@@ -75,7 +66,7 @@ class HostPositions:
         metrics = None
         if ctx.processes > 1:  # every task's weights (Eq. 3) on the owner's device
             omega_inputs = distributed.fetch(omega_inputs)
-        if self.local_task(t) is not None:
+        if ctx.local_index(t) is not None:
             try:
                 metrics = self._train_here(t, task, omega_inputs)
             except NonFiniteError as e:
@@ -163,7 +154,8 @@ class HostPositions:
         `act(block, row, obs, step)`, `policies = (block, row)`: the policies of the rows on
         `t`'s device (`task_block`; default the current ones) and `t`'s row in them. Host
         arrays `[n, ...]`."""
-        ctx, steps, here = self.ctx, [], self.local_task(t)
+        ctx = self.ctx
+        steps, here = [], ctx.local_index(t)
         if policies is None:
             policies = task_block(self.learner.policies.agent.acting_view(self.learner.state), t)
         block, row = policies[:2]
@@ -200,7 +192,7 @@ class HostPositions:
         again (RuntimeError after more than `MAX_DISCARDED_EPISODES` of them)."""
         ctx = self.ctx
         policies = self.learner.policies.copy(self.learner.state, one_device=True)
-        here = [k for k, (_, task) in enumerate(directions) if self.local_task(task) is not None]
+        here = [k for k, (_, task) in enumerate(directions) if ctx.local_index(task) is not None]
         groups = [here] if self.env.steps_tasks_together else [[k] for k in here]
         results = {}
         try:
@@ -236,7 +228,7 @@ class HostPositions:
             if queues[task]:
                 k = queues[task].pop(0)
                 policy = directions[k][0]
-                runs[task] = _MutualRun(k, policy, task, self.local_task(task), names)
+                runs[task] = _MutualRun(k, policy, task, self.ctx.local_index(task), names)
                 runs[task].start_episode(env)
             else:
                 del runs[task]
