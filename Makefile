@@ -13,6 +13,7 @@ SEED ?=
 OUT ?=
 ENVS ?=
 PRESET ?=
+INIT ?=
 NET ?=
 PRIOR ?=
 KAPPA ?=
@@ -25,6 +26,8 @@ DEVICES ?=
 OVERLAP ?=
 EVAL_EPISODES ?=
 FINAL_EVAL_EPISODES ?=
+# make study: which pre-registered study (fix or transfer; experiments/study.py)
+STUDY ?=
 # make compare options
 ALGOS ?= camrl,sac
 SEEDS ?=
@@ -39,11 +42,11 @@ ARGS ?=
 # The variables each target takes; any other is refused, an unknown one (a typo such as EPOCH=3
 # would otherwise run the defaults) and one the target does not use (`make study ALGO=sac` would
 # otherwise run without it) alike. PYTHON (the interpreter that makes .venv) every target takes.
-RUN_SETTING_VARS := TASKS EPOCHS SEED OUT ENVS NET PRIOR KAPPA RADIUS OMEGA_THROUGH_ADAM \
+RUN_SETTING_VARS := TASKS EPOCHS SEED OUT ENVS NET INIT PRIOR KAPPA RADIUS OMEGA_THROUGH_ADAM \
 	CURRICULUM CKPT_EVERY DEVICES OVERLAP EVAL_EPISODES FINAL_EVAL_EPISODES
 experiment_vars := $(RUN_SETTING_VARS) ALGO PRESET SEEDS RESUME ARGS
 compare_vars := $(RUN_SETTING_VARS) ALGOS PRESET SEEDS PRESETS DISTRAL_GRID BASELINE ARGS
-study_vars := TASKS EPOCHS SEEDS SEED OUT ENVS EVAL_EPISODES FINAL_EVAL_EPISODES ARGS
+study_vars := STUDY TASKS EPOCHS SEEDS SEED OUT ENVS EVAL_EPISODES FINAL_EVAL_EPISODES ARGS
 figures_vars := RUN
 bench_vars := TASKS
 test_vars := TEST_WORKERS
@@ -73,7 +76,8 @@ flag = $(if $($(1)),$(2) $($(1)))
 bool_flag = $(if $(call is_true,$($(1))),$(2),$(if $(call is_false,$($(1))),$(3)))
 
 RUN_SETTINGS = $(call flag,TASKS,--tasks) $(call flag,EPOCHS,--epochs) $(call flag,OUT,--out) \
-	$(call flag,ENVS,--envs) $(call flag,NET,--net) $(call flag,PRIOR,--camrl.prior) \
+	$(call flag,ENVS,--envs) $(call flag,NET,--net) $(call flag,INIT,--init) \
+	$(call flag,PRIOR,--camrl.prior) \
 	$(call flag,CURRICULUM,--curriculum) $(call flag,KAPPA,--camrl.kappa) \
 	$(call flag,RADIUS,--camrl.radius) \
 	$(call bool_flag,OMEGA_THROUGH_ADAM,--camrl.omega-through-adam,--camrl.no-omega-through-adam) \
@@ -93,7 +97,7 @@ help:
 	@echo "make experiment   train one run (default: CAMRL on MT10, 150 epochs); writes runs/<name>/"
 	@echo "make test         the test suite (jit disabled; pure tests also jitted)"
 	@echo "make compare      several algorithms / presets, same tasks, seeds and budget; tables"
-	@echo "make study        the pre-registered CAMRL-against-SAC study (TASKS=mt3 EPOCHS=30 SEEDS=5)"
+	@echo "make study        a pre-registered CAMRL-against-SAC study (TASKS=mt3 EPOCHS=30 SEEDS=5)"
 	@echo "make figures      figures of RUN=\"<run> [<run> ...]\""
 	@echo "make bench        update and end-to-end throughput benchmarks"
 	@echo "make lint|format  ruff; make setup: the .venv; make clean: remove it"
@@ -108,6 +112,8 @@ help:
 	@echo "  OMEGA_THROUGH_ADAM=(0)  CURRICULUM=(''; the suite's: mrcl on minigrid9, else none)"
 	@echo "  CKPT_EVERY=(0; checkpoint every n epochs. 0 = at the first epoch end 10 min after the last)"
 	@echo "  RESUME=(0; 1 takes the newest resumable run)  OVERLAP=(1)  NET=(paper; or metaworld)"
+	@echo "  INIT=(shared; every task's networks from one draw, or independent)"
+	@echo "  STUDY=(fix; the study make study runs, or transfer)"
 	@echo "  DEVICES=(0; the most devices that divide T. On CPU 1 for the shared-network ALGOs)"
 	@echo "  EVAL_EPISODES=(10)  FINAL_EVAL_EPISODES=(50)  ALGOS=(camrl,sac)  PRESETS=('')"
 	@echo "  DISTRAL_GRID=(0)  BASELINE=('')  RUN=('')  TEST_WORKERS=($(TEST_WORKERS))"
@@ -148,8 +154,9 @@ experiment: setup
 compare: setup
 	$(PY) experiments/compare.py $(strip $(COMPARE_ARGS))
 
-# make study: its own defaults (TASKS=mt3 EPOCHS=30 SEEDS=5, experiments/study.py) unless given
-STUDY_ARGS = $(call flag,TASKS,--tasks) $(call flag,EPOCHS,--epochs) $(call flag,SEEDS,--seeds) \
+# make study: its own defaults (STUDY=fix TASKS=mt3 EPOCHS=30 SEEDS=5, experiments/study.py)
+# unless given
+STUDY_ARGS = $(call flag,STUDY,--study) $(call flag,TASKS,--tasks) $(call flag,EPOCHS,--epochs) $(call flag,SEEDS,--seeds) \
 	$(call flag,SEED,--seed) $(call flag,OUT,--out) $(call flag,ENVS,--envs) \
 	$(call flag,EVAL_EPISODES,--eval-episodes) \
 	$(call flag,FINAL_EVAL_EPISODES,--final-eval-episodes) $(ARGS)

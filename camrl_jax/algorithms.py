@@ -49,6 +49,7 @@ def env_sac(cfg: TrainConfig, env: TaskEnv, regulariser=None) -> SAC:
         discrete=env.discrete,
         image_shape=env.image_shape,
         prestrided=env.image_prestrided,
+        independent_init=cfg.init == "independent",
     )
 
 
@@ -61,11 +62,17 @@ def _stacked_sac(cfg: TrainConfig, env: TaskEnv, num_tasks: int) -> Agent:
 
 
 def _ac(cfg: TrainConfig, env: TaskEnv, num_tasks: int) -> AC:
-    return make_ac(cfg.ac, cfg.sac, env.obs_dim, env.act_dim, **_spaces(env))
+    independent = cfg.init == "independent"
+    return make_ac(
+        cfg.ac, cfg.sac, env.obs_dim, env.act_dim, **_spaces(env), independent_init=independent
+    )
 
 
 def _distral(cfg: TrainConfig, env: TaskEnv, num_tasks: int) -> Agent:
-    return make_distral(cfg.sac, cfg.distral, env.obs_dim, env.act_dim, **_spaces(env))
+    independent = cfg.init == "independent"
+    return make_distral(
+        cfg.sac, cfg.distral, env.obs_dim, env.act_dim, **_spaces(env), independent_init=independent
+    )
 
 
 def shared_networks(cfg: TrainConfig, env: TaskEnv, num_tasks: int):

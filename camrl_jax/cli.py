@@ -189,9 +189,14 @@ def seed_group(out: str | Path) -> SeedGroup | None:
 def config_from_dict(stored: dict, cls: type = TrainConfig) -> Any:
     """A config dataclass from its `dataclasses.asdict` JSON form (`config.json`): lists become
     tuples, null in a float field is inf (JSON has no inf; a NaN is never valid), a field the
-    dict lacks (added since) keeps its default, an unknown key raises TypeError."""
+    dict lacks (added since) keeps its default, a renamed one (`config.renamed_fields`) is read
+    under its new name, an unknown key raises TypeError."""
     hints = get_type_hints(cls)
     values = {}
+    if cls is TrainConfig and "independent_init" in stored.get("sac", {}):  # renamed: `init`
+        stored = {**stored, "sac": dict(stored["sac"])}
+        independent = stored["sac"].pop("independent_init")
+        stored.setdefault("init", "independent" if independent else "shared")
     for name, value in stored.items():
         if name not in hints:
             raise TypeError(f"unknown field {cls.__name__}.{name}")

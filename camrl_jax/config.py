@@ -16,6 +16,8 @@ from typing import Any
 # Algorithms (`ALGO=`): CAMRL, the paper's baselines (camrl_jax.baselines), independent SAC.
 ALGOS = ("camrl", "sac", "ac", "mtsac", "mhsac", "pcgrad", "distral", "softmodule", "yolor")
 ENV_STRATEGIES = ("async", "sync")
+INITS = ("shared", "independent")  # `TrainConfig.init`
+TRANSFER_SPACES = ("weights", "policy")  # `CAMRLConfig.transfer_space`
 # Training curricula of a suite's tasks: "" = the suite's default (MiniGrid: mrcl, else none).
 CURRICULA = ("", "mrcl", "none")
 # The replay buffer may use at most this much memory by default (all tasks together).
@@ -42,7 +44,6 @@ class SACConfig:
     target_entropy_scale: float = 1.0  # target entropy = -scale * |A|
     log_std_min: float = -20.0  # lower clip of the actor's log standard deviation
     log_std_max: float = 2.0  # upper clip of the actor's log standard deviation
-    independent_init: bool = False  # each task's networks from a draw of its own (False: one)
     max_grad_norm: float = 0.0  # global-norm clipping of each network's gradient (0 = off)
     adam_eps: float = 1e-8  # Adam's epsilon
 
@@ -101,6 +102,13 @@ class CAMRLConfig:
     mutual_episodes: int = 1  # episodes per direction of a pair
     mutual_horizon: int = 200  # step cap of a mutual-evaluation episode
     embedding_states: int = 100  # replay states for the embedding similarity
+    # Transfer options beyond the paper (SPEC section 6; README, Options). transfer_ratio > 0
+    # holds the decoupled parameter-space step at this multiple of the norm of the same
+    # update's policy-loss gradient (0: the paper's kappa * lambda1, whatever it comes to)
+    transfer_ratio: float = 0.0
+    # where Eq. 3's pull and Eq. 15's basis term are measured: 'weights' (the paper: the
+    # flattened actors) or 'policy' (the actors' pre-squashing mean actions on replay states)
+    transfer_space: str = "weights"
 
 
 # Ablations of SPEC section 10 (and the paper's ablation table), as changes to CAMRLConfig.
@@ -149,6 +157,9 @@ class TrainConfig:
 
     tasks: str = "mt10"  # mt10 mt50 mt3 mt1 minigrid9 cheetah-vel ant-dir atari10, or a,b,c names
     algo: str = "camrl"  # camrl sac ac mtsac mhsac pcgrad distral softmodule yolor
+    # per-task networks (sac, camrl, distral's task policies, ac): 'shared', every task's from
+    # one draw (SPEC section 1), or 'independent', each task's from a draw of its own
+    init: str = "shared"
     epochs: int = 150  # each epoch = `steps_per_epoch` env steps per task
     steps_per_epoch: int = 500  # K; one Meta-World episode
     prefill: int = 5000  # random-action steps per task before the first epoch
@@ -207,6 +218,7 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             f"unknown env strategy {cfg.envs!r}; valid choices: {', '.join(ENV_STRATEGIES)}"
         )
     _choice("curriculum", cfg.curriculum, CURRICULA)
+    _choice("init", cfg.init, INITS)
     if cfg.curriculum == "mrcl" and suite != "minigrid":
         raise ConfigError(
             f"curriculum 'mrcl' is MiniGrid's mastering-rate teacher; task set {cfg.tasks!r} "
@@ -292,8 +304,14 @@ def _validate_camrl(c: CAMRLConfig) -> None:
     for name in ("a", "b"):  # inf is allowed: it switches the I_mul term off
         if not getattr(c, name) > 0:
             raise ConfigError(f"invalid camrl.{name}={getattr(c, name)!r}; it must be > 0 (or inf)")
-    for name in ("c", "d", "mu1", "mu2", "kappa"):
+    for name in ("c", "d", "mu1", "mu2", "kappa", "transfer_ratio"):
         _positive(f"camrl.{name}", getattr(c, name), allow_zero=True)
+    _choice("camrl.transfer_space", c.transfer_space, TRANSFER_SPACES)
+    if c.transfer_ratio and c.omega_through_adam:
+        raise ConfigError(
+            f"invalid camrl.transfer_ratio={c.transfer_ratio!r} with camrl.omega_through_adam: "
+            "the ratio holds the decoupled step's strength; use one or the other"
+        )
     if not (c.radius > 0.0 and math.isfinite(c.radius)):
         raise ConfigError(
             f"invalid camrl.radius={c.radius!r}; it must be a positive number (the paper's "
@@ -345,6 +363,16 @@ def config_fields(config: Mapping | Any) -> dict[str, Any]:
                 flat[f"{prefix}{key}"] = value
 
     walk(json.loads(json.dumps(plain(config))), "")
+    return renamed_fields(flat)
+
+
+def renamed_fields(flat: dict[str, Any]) -> dict[str, Any]:
+    """Dotted fields of a config written before a field was renamed, under today's names:
+    `sac.independent_init` (a bool) became `init` ('independent' / 'shared')."""
+    if "sac.independent_init" in flat:
+        flat = dict(flat)
+        independent = flat.pop("sac.independent_init")
+        flat.setdefault("init", "independent" if independent else "shared")
     return flat
 
 

@@ -50,14 +50,19 @@ class ActorRegulariser(NamedTuple):
     """Additions to one task's actor update; `inputs` is the update's `reg_inputs`.
 
     `loss_scale(inputs) -> c []`: the actor's loss is `(1 + c) L(w)` (through Adam).
-    `penalty(actor_params, inputs) -> []`: a parameter-space term, applied as a decoupled
-    gradient step at the actor's learning rate after Adam's update (`decoupled`, as AdamW
-    decouples weight decay), or added to the loss that Adam sees (`decoupled=False`).
+    `penalty(actor_params, inputs, obs, policy_output) -> []`: a parameter-space term, applied
+    as a decoupled gradient step at the actor's learning rate after Adam's update
+    (`decoupled`, as AdamW decouples weight decay), or added to the loss that Adam sees
+    (`decoupled=False`); `obs [B, o]` is the update's batch and `policy_output(actor_params,
+    obs) -> [B, A]` the actor's pre-squashing mean action (the logits, discrete).
+    `ratio > 0` (decoupled only): the step's gradient is rescaled at every update to `ratio`
+    times the norm of the policy-loss gradient (`camrl.transfer_ratio`).
     """
 
     loss_scale: Callable[[Any], jax.Array]
-    penalty: Callable[[Params, Any], jax.Array]
+    penalty: Callable[[Params, Any, jax.Array, Callable], jax.Array]
     decoupled: bool = True
+    ratio: float = 0.0
 
 
 class SACState(struct.PyTreeNode):
@@ -106,6 +111,7 @@ def make_sac(
     discrete: bool = False,
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
+    independent_init: bool = False,
 ) -> SAC:
     """Build the pure SAC functions of one task; see the module docstring. (Over 80 lines: a
     closure factory whose short nested functions share its arguments and networks.)
@@ -114,6 +120,8 @@ def make_sac(
     otherwise tanh-Gaussian SAC, `batch.action` `[B, act_dim]`. `image_shape` (H, W, C): the
     observations are flattened uint8 frames and both networks start with the conv torso
     (`prestrided`: the frames hold only the pixels its first convolution reads).
+    `independent_init` (`init=independent`): `init_stacked` draws each task's networks from a
+    key of its own instead of broadcasting one draw.
     """
     nets = make_networks(
         act_dim,
@@ -156,11 +164,17 @@ def make_sac(
 
     def init_stacked(key: jax.Array, num_tasks: int, action_mask=None) -> SACState:
         """`[T, ...]` state: one common initialisation broadcast to all tasks (SPEC section 1),
-        or independent ones if `cfg.independent_init`. `action_mask` `[T, A]` bool (discrete:
+        or independent ones with `independent_init`. `action_mask` `[T, A]` bool (discrete:
         each task's valid actions; default all valid)."""
-        return stack_task_states(init, key, num_tasks, cfg.independent_init, action_mask)
+        return stack_task_states(init, key, num_tasks, independent_init, action_mask)
 
     # --- policy-specific parts -------------------------------------------------------------
+    def policy_output(actor_params, obs):
+        """The actor's raw output `[B, A]`: the logits (discrete) or the Gaussian's mean
+        before the tanh squashing."""
+        out = nets.actor.apply(actor_params, obs)
+        return out if discrete else out[0]
+
     def policy_sample(actor_params, obs, key, mask):
         """Continuous: reparameterised `(a [B, A], log pi(a|s) [B])`. Discrete: the full
         distribution `(pi [B, A], log pi [B, A])` (expectations are exact, SPEC section 1)."""
@@ -214,7 +228,8 @@ def make_sac(
         decoupled), then the decoupled penalty step: `(actor_params, opt_state, L, E[log pi],
         extra metrics)`. Extra metrics with a regulariser: `regulariser` (`c L + penalty`),
         `omega_grad_ratio` (`||c grad L + grad penalty|| / ||grad L||`) and `omega_pull_ratio`
-        (`||grad penalty|| / ||grad L||`: the parameter-space part alone)."""
+        (`||grad penalty|| / ||grad L||`: the parameter-space part alone, `regulariser.ratio`
+        when that holds it; `regulariser` then counts the penalty at the held strength)."""
         params = state.actor_params
         (p_loss, log_prob), g_policy = jax.value_and_grad(policy_loss_of, has_aux=True)(
             params, critic_params, state.log_alpha, obs, key, state.action_mask
@@ -223,7 +238,15 @@ def make_sac(
             params, opt_state = opt_step(optimiser, params, state.actor_opt_state, g_policy)
             return params, opt_state, p_loss, log_prob, {"regulariser": jnp.zeros(())}
         scale = regulariser.loss_scale(reg_inputs)
-        penalty, g_penalty = jax.value_and_grad(regulariser.penalty)(params, reg_inputs)
+        penalty, g_penalty = jax.value_and_grad(regulariser.penalty)(
+            params, reg_inputs, obs, policy_output
+        )
+        policy_norm = jnp.maximum(optax.tree.norm(g_policy), jnp.finfo(jnp.float32).tiny)
+        if regulariser.ratio:  # the parameter-space step held at `ratio` ||grad L||
+            penalty_norm = optax.tree.norm(g_penalty)
+            held = regulariser.ratio * policy_norm / jnp.maximum(penalty_norm, 1e-30)
+            held = jnp.where(penalty_norm > 0, held, 0.0)
+            penalty, g_penalty = held * penalty, jax.tree.map(lambda g: held * g, g_penalty)
         g_adam = jax.tree.map(lambda g: (1.0 + scale) * g, g_policy)
         if not regulariser.decoupled:
             g_adam = jax.tree.map(jnp.add, g_adam, g_penalty)
@@ -231,7 +254,6 @@ def make_sac(
         if regulariser.decoupled:
             params = jax.tree.map(lambda w, g: w - cfg.lr * g, params, g_penalty)
         g_omega = jax.tree.map(lambda gl, gp: scale * gl + gp, g_policy, g_penalty)
-        policy_norm = jnp.maximum(optax.tree.norm(g_policy), jnp.finfo(jnp.float32).tiny)
         extra = {
             "regulariser": scale * p_loss + penalty,
             "omega_grad_ratio": optax.tree.norm(g_omega) / policy_norm,

@@ -199,8 +199,8 @@ def bench_camrl(args) -> dict:
     from camrl_jax.sac import make_sac
 
     t, obs_dim, act_dim, k_steps, g = args.tasks, 39, 4, args.steps, 50
-    cfg, sac_cfg = CAMRLConfig(), SACConfig(independent_init=True)
-    agents = make_sac(sac_cfg, obs_dim, act_dim).init_stacked(jax.random.key(0), t)
+    cfg, sac = CAMRLConfig(), make_sac(SACConfig(), obs_dim, act_dim, independent_init=True)
+    agents = sac.init_stacked(jax.random.key(0), t)
     camrl = init_camrl_state(t)
     rng = np.random.default_rng(0)
     perf = np.where(rng.uniform(size=(t, t)) < 0.3, rng.normal(size=(t, t)), np.nan)
@@ -230,7 +230,8 @@ def bench_camrl(args) -> dict:
         jnp.zeros((t, 1000)),
     )
     replay = rb.ReplayState(data, jnp.zeros(t, jnp.int32), jnp.full(t, 1000, jnp.int32))
-    sac_reg = make_sac(sac_cfg, obs_dim, act_dim, make_regulariser(cfg))
+    sac_cfg = SACConfig()
+    sac_reg = make_sac(sac_cfg, obs_dim, act_dim, make_regulariser(cfg), independent_init=True)
     task_step = make_task_step(sac_reg, sac_cfg.batch_size, g)
     box["agents"] = agents
 

@@ -1,10 +1,14 @@
-"""`make study`: does CAMRL help? A pre-registered comparison with paired seeds.
+"""`make study`: does CAMRL help? Pre-registered comparisons with paired seeds.
 
     python experiments/study.py                                  # mt3, 30 epochs, 5 seeds
     python experiments/study.py --tasks mt10 --epochs 150 --seeds 5   # the full study
+    python experiments/study.py --study transfer                 # the transfer study
 
-Arms (fixed before any result was seen; every arm runs seeds 0..n-1, so seed s of each arm
-starts from the same networks and environments):
+Two studies (`--study`, `make study STUDY=`), their arms and questions fixed before any of
+their results was seen; every arm runs seeds 0..n-1, so seed s of each arm starts from the
+same environments (and, for arms of the same `init`, the same networks).
+
+`fix` (the default), arms:
 
 - `sac`: independent SAC, the baseline;
 - `camrl-through-adam`: CAMRL with Omega's parameter terms in the loss Adam sees (the
@@ -15,14 +19,24 @@ starts from the same networks and environments):
 - `camrl-no-mode-switch`: CAMRL with `PRESET=no_mode_switch` (every epoch after warm-up is a
   curriculum epoch).
 
-Runs go to `<out>/<arm>/seed<s>/` (default out: `runs/study-<tasks>`), seed by seed so that an
+`transfer` (issue 28: can CAMRL's transfer help once it acts?), arms, each with its `init`
+fixed (the code's default is `shared`):
+- `sac`: SAC, `init=independent`;
+- `sac-shared`: SAC, `init=shared`;
+- `camrl-transfer`: `PRESET=transfer`, `init=independent`;
+- `camrl-transfer-shared`: `PRESET=transfer`, `init=shared`, `camrl.transfer_ratio=0.1`;
+- `camrl-transfer-policy`: `PRESET=transfer`, `init=independent`,
+  `camrl.transfer_space=policy`, `camrl.transfer_ratio=0.1`.
+
+Runs go to `<out>/<arm>/seed<s>/` (default out: `runs/study-<tasks>`, `runs/study-transfer-
+<tasks>` for `transfer`), seed by seed so that an
 interrupted study holds complete pairs. A finished run is reused only if its configuration is
 identical (else the arm goes to `<arm>-<digest>/`, as in `make compare`); an unfinished one is
 resumed from its last checkpoint (every `CKPT_EVERY` epochs); one interrupted before its first
 checkpoint is moved aside to `<dir>.interrupted-<time>/` and started again. `<out>/study.md`
 holds the tables of SPEC section 12 (rliable's aggregates with 95% CIs, the probability of
 improvement and the paired per-seed differences against `sac`) and the answers to the study's
-three questions (`findings`); the figures go to `<out>/figures/`. `--from-json
+questions (`findings`); the figures go to `<out>/figures/`. `--from-json
 <out>/study-scores.json` rebuilds every `study.*` file from the score matrices alone (no runs).
 """
 
@@ -34,6 +48,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from compare import _figures, place_run, plan_dirs, run_plan
@@ -49,15 +64,83 @@ from tables import (
 
 from camrl_jax.aggregate import BOOTSTRAP_REPS, paired_difference
 
-ARMS = {  # arm: (algorithm, CAMRL preset, further camrl.* changes)
-    "sac": ("sac", "default", {}),
-    "camrl-through-adam": ("camrl", "default", {"omega_through_adam": True}),
-    "camrl": ("camrl", "default", {}),
-    "camrl-transfer": ("camrl", "transfer", {}),
-    "camrl-no-mode-switch": ("camrl", "no_mode_switch", {}),
+
+class Arm(NamedTuple):
+    """One arm: its algorithm, CAMRL preset, further `camrl.*` changes and `TrainConfig`
+    changes (`init`)."""
+
+    algo: str
+    preset: str = "default"
+    camrl: dict | None = None  # None: no change
+    run: dict | None = None
+
+
+class Question(NamedTuple):
+    """A paired difference `x - y` of the study and what it asks; `margin`: judged as
+    non-inferiority at that fraction of the baseline's mean (else against 0)."""
+
+    x: str
+    y: str
+    question: str
+    margin: float | None = None
+
+
+NON_INFERIORITY = 0.05  # margin: CAMRL is non-inferior if the CI's lower end > -5% of SAC's mean
+HELD = {"transfer_ratio": 0.1}
+STUDIES = {
+    "fix": (
+        {
+            "sac": Arm("sac"),
+            "camrl-through-adam": Arm("camrl", camrl={"omega_through_adam": True}),
+            "camrl": Arm("camrl"),
+            "camrl-transfer": Arm("camrl", "transfer"),
+            "camrl-no-mode-switch": Arm("camrl", "no_mode_switch"),
+        },
+        (
+            Question("camrl", "sac", "Is fixed CAMRL non-inferior to SAC?", NON_INFERIORITY),
+            Question(
+                "camrl",
+                "camrl-through-adam",
+                "Does the fix change the outcome against the old behaviour?",
+            ),
+            Question(
+                "camrl-transfer",
+                "camrl",
+                "Does PRESET=transfer help or hurt (against fixed CAMRL)?",
+            ),
+            Question("camrl-transfer", "sac", "PRESET=transfer against SAC"),
+            Question("camrl-no-mode-switch", "camrl", "PRESET=no_mode_switch against fixed CAMRL"),
+        ),
+    ),
+    "transfer": (
+        {
+            "sac": Arm("sac", run={"init": "independent"}),
+            "sac-shared": Arm("sac", run={"init": "shared"}),
+            "camrl-transfer": Arm("camrl", "transfer", run={"init": "independent"}),
+            "camrl-transfer-shared": Arm("camrl", "transfer", HELD, {"init": "shared"}),
+            "camrl-transfer-policy": Arm(
+                "camrl", "transfer", {**HELD, "transfer_space": "policy"}, {"init": "independent"}
+            ),
+        },
+        (
+            Question("sac-shared", "sac", "Does shared initialisation change SAC?"),
+            Question("camrl-transfer", "sac", "Does a transfer arm beat SAC?"),
+            Question("camrl-transfer-shared", "sac", "Does a transfer arm beat SAC?"),
+            Question("camrl-transfer-policy", "sac", "Does a transfer arm beat SAC?"),
+            Question(
+                "camrl-transfer-shared",
+                "camrl-transfer",
+                "Does shared initialisation (with the held ratio) change the transfer arm?",
+            ),
+            Question(
+                "camrl-transfer-policy",
+                "camrl-transfer",
+                "Does the function-space pull (with the held ratio) change the transfer arm?",
+            ),
+        ),
+    ),
 }
 BASELINE = "sac"
-NON_INFERIORITY = 0.05  # margin: CAMRL is non-inferior if the CI's lower end > -5% of SAC's mean
 CKPT_EVERY = 5  # epochs between checkpoints: an interruption loses at most this many
 MIN_SEEDS = 3  # fewer seeds support no claim (SPEC section 12)
 
@@ -77,6 +160,7 @@ class StudyOptions:
     """Options of `study.py`; the runs' settings are `TrainConfig`'s flags (`--tasks`,
     `--epochs`, `--envs`, ...; the study's defaults: `STUDY_DEFAULTS`)."""
 
+    study: str = "fix"  # which pre-registered study: fix or transfer (module docstring)
     seeds: int = 5  # paired seeds seed..seed+n-1 of every arm
     bootstrap_reps: int = BOOTSTRAP_REPS  # bootstrap replications of every confidence interval
     figures: bool = True  # draw the figures
@@ -101,14 +185,24 @@ def plan(args, base, out: Path) -> dict:
 
     if args.seeds < 1:
         raise ConfigError(f"invalid seeds={args.seeds}; it must be at least 1")
+    arms = study_arms(args.study)
     runs = {}
     for seed in range(base.seed, base.seed + args.seeds):
-        for arm, (algo, preset_name, changes) in ARMS.items():
-            camrl = dataclasses.replace(preset(preset_name), **changes)
-            cfg = base.replace(algo=algo, seed=seed, out="", camrl=camrl)
+        for arm, row in arms.items():
+            camrl = dataclasses.replace(preset(row.preset), **(row.camrl or {}))
+            cfg = base.replace(algo=row.algo, seed=seed, out="", camrl=camrl, **(row.run or {}))
             run_dir, cfg = place_run(out, arm, seed, validate(cfg, tuple(TASK_SETS)))
             runs[arm, seed] = (run_dir, cfg, [*to_args(cfg), "--no-figures"])
     return runs
+
+
+def study_arms(name: str) -> dict[str, Arm]:
+    """The arms of study `name`; ConfigError naming the studies for any other."""
+    from camrl_jax.config import ConfigError
+
+    if name not in STUDIES:
+        raise ConfigError(f"unknown study {name!r}; valid choices: {', '.join(STUDIES)}")
+    return STUDIES[name][0]
 
 
 def verdict(diff, margin: float | None = None) -> str:
@@ -127,22 +221,11 @@ def verdict(diff, margin: float | None = None) -> str:
     return "no difference detected (the CI includes 0)"
 
 
-def findings(runs: dict, score: str, reps: int) -> str:
-    """The study's three questions, answered from paired differences of the per-seed task mean
-    of `score` with 95% bootstrap CIs over the seeds."""
+def findings(runs: dict, score: str, reps: int, study: str = "fix") -> str:
+    """Study `study`'s questions, answered from paired differences of the per-seed task mean of
+    `score` with 95% bootstrap CIs over the seeds."""
     matrix = lambda arm: runs[arm].success if score == "success" else runs[arm].returns
     seeds = min(len(r.seeds) for r in runs.values())
-    pairs = (
-        ("camrl", "sac", "Is fixed CAMRL non-inferior to SAC?"),
-        (
-            "camrl",
-            "camrl-through-adam",
-            "Does the fix change the outcome against the old behaviour?",
-        ),
-        ("camrl-transfer", "camrl", "Does PRESET=transfer help or hurt (against fixed CAMRL)?"),
-        ("camrl-transfer", "sac", "PRESET=transfer against SAC"),
-        ("camrl-no-mode-switch", "camrl", "PRESET=no_mode_switch against fixed CAMRL"),
-    )
     lines = [
         "## Findings",
         "",
@@ -154,16 +237,15 @@ def findings(runs: dict, score: str, reps: int) -> str:
         lines += ["", f"{claim}; the differences below are reported, not judged."]
     lines += ["", "| question | difference | 95% CI | answer |", "|---|---|---|---|"]
     base = float(matrix(BASELINE)[:seeds].mean())
-    for x, y, question in pairs:
+    questions = STUDIES[study][1]
+    for x, y, question, fraction in questions:
         d = paired_difference(matrix(x)[:seeds], matrix(y)[:seeds], reps=reps)
-        margin = -NON_INFERIORITY * abs(base) if (x, y) == ("camrl", "sac") else None
+        margin = None if fraction is None else -fraction * abs(base)
         answer = verdict(d, margin) if seeds >= MIN_SEEDS else "no claim (too few seeds)"
         interval = f"[{d.low:+.3f}, {d.high:+.3f}]"
         lines.append(f"| {question} `{x}` - `{y}` | {d.point:+.3f} | {interval} | {answer} |")
-    lines += [
-        "",
-        f"Non-inferiority margin: {NON_INFERIORITY:.0%} of SAC's mean {score} ({base:.3f}).",
-    ]
+    for fraction in sorted({q.margin for q in questions if q.margin is not None}):
+        lines += ["", f"Non-inferiority margin: {fraction:.0%} of SAC's mean {score} ({base:.3f})."]
     return "\n".join(lines)
 
 
@@ -181,8 +263,9 @@ def rebuild_study(path: Path, command: str | None = None) -> str:
     findings and the cost it recorded; returns the text of `study.md`."""
     text, runs, document = rebuild_from_json(path, command)
     score, reps = document.get("score", "success"), document.get("bootstrap_reps", BOOTSTRAP_REPS)
-    cost = (document.get("extra") or {}).get("cost", "Cost: not recorded.")
-    text = "\n\n".join([text, findings(runs, score, reps), cost])
+    extra = document.get("extra") or {}
+    cost, study = extra.get("cost", "Cost: not recorded."), extra.get("study", "fix")
+    text = "\n\n".join([text, findings(runs, score, reps, study), cost])
     (Path(path).parent / "study.md").write_text(text + "\n", encoding="utf-8")
     return text
 
@@ -195,7 +278,9 @@ def _main(argv=None) -> int:
         if args.from_json:
             print(rebuild_study(Path(args.from_json), command_line(__file__, argv)))
             return 0
-        out = Path(base.out or f"runs/study-{base.tasks.replace(',', '+')}")
+        study_arms(args.study)
+        prefix = "study" if args.study == "fix" else f"study-{args.study}"
+        out = Path(base.out or f"runs/{prefix}-{base.tasks.replace(',', '+')}")
         runs = plan(args, base, out)
     except (ConfigError, TableError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -230,9 +315,10 @@ def _main(argv=None) -> int:
         args.bootstrap_reps,
         dirs,
         command,
-        extra={"cost": cost},
+        extra={"cost": cost, "study": args.study},
     )
-    text = "\n\n".join([text, findings(loaded, score_metric(suite), args.bootstrap_reps), cost])
+    score = score_metric(suite)
+    text = "\n\n".join([text, findings(loaded, score, args.bootstrap_reps, args.study), cost])
     (out / "study.md").write_text(text + "\n", encoding="utf-8")
     print(text)
     print(f"study written to {out / 'study.md'}")

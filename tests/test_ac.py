@@ -20,7 +20,7 @@ from camrl_jax.nets import make_networks
 
 T, OBS, N = 3, 5, 8
 CONT_ACT, DISC_ACT = 2, 4  # the shapes of test_sac.py / test_sac_discrete.py
-SAC_CFG = SACConfig(hidden=(16, 16), independent_init=True)
+SAC_CFG = SACConfig(hidden=(16, 16))
 CFG = ACConfig(entropy_coef=0.05, max_grad_norm=0.5)
 # task 0: all 4 actions valid; task 1: the first 3; task 2: the first 2
 MASKS = np.array([[1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 0, 0]], bool)
@@ -30,8 +30,9 @@ MASKS = np.array([[1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 0, 0]], bool)
 targets_of = jax.jit(n_step_targets, static_argnums=4)
 
 
-def build(discrete, cfg=CFG, sac_cfg=SAC_CFG):
-    return make_ac(cfg, sac_cfg, OBS, DISC_ACT if discrete else CONT_ACT, discrete=discrete)
+def build(discrete, cfg=CFG, sac_cfg=SAC_CFG, independent_init=True):
+    act_dim = DISC_ACT if discrete else CONT_ACT
+    return make_ac(cfg, sac_cfg, OBS, act_dim, discrete=discrete, independent_init=independent_init)
 
 
 @functools.cache
@@ -265,7 +266,7 @@ def test_gradient_clipping_bounds_the_first_adam_step():
 
 
 def test_common_and_independent_initialisation():
-    common = build(False, sac_cfg=SACConfig(hidden=(16, 16))).init(jax.random.key(0), T)
+    common = build(False, independent_init=False).init(jax.random.key(0), T)
     indep = initial_state(False)
     for leaf in jax.tree.leaves((common.actor_params, common.critic_params)):
         assert leaf.shape[0] == T

@@ -177,3 +177,25 @@ def test_bad_algorithm_and_ac_rollout_are_refused():
         validate(tiny("maml"))
     with pytest.raises(ConfigError, match=r"ac\.n_steps=3; it must divide update_every=4"):
         validate(tiny("ac", ac=ACConfig(n_steps=3)))
+
+
+@pytest.mark.parametrize("algo", ["sac", "camrl", "distral", "ac"])
+def test_init_shared_starts_every_task_from_the_same_parameters(algo):
+    """`init=shared` (the default, SPEC section 1): all T rows of every parameter leaf of the
+    per-task networks are equal before the first update; `init=independent`: they differ."""
+    from camrl_jax.algorithms import make_learner
+
+    env = FakeTaskEnv(num_tasks=3)
+    for init in ("shared", "independent"):
+        cfg = tiny_train_config(algo=algo, init=init)
+        learner = make_learner(cfg, env)
+        state = learner.init(jax.random.key(0), 3, None)
+        tasks = state.tasks if algo == "distral" else state
+        leaves = jax.tree.leaves((tasks.actor_params, tasks.critic_params))
+        same = [bool(np.all(np.asarray(x) == np.asarray(x)[:1])) for x in leaves]
+        kernels = [x for x in leaves if x.ndim >= 3]  # weight matrices, not zero biases
+        assert (
+            all(same)
+            if init == "shared"
+            else not all(np.all(np.asarray(x) == np.asarray(x)[:1]) for x in kernels)
+        )

@@ -198,3 +198,29 @@ def test_single_task_camrl_is_sac_record_for_record(tmp_path):
         assert camrl["mode"] == "parallel"
         for key in shared:
             assert camrl[key] == sac[key], key
+
+
+@pytest.mark.parametrize("space", ["weights", "policy"])
+def test_a_held_transfer_ratio_is_every_curriculum_record_s_parameter_space_ratio(tmp_path, space):
+    """`camrl.transfer_ratio=0.1` (in either `transfer_space`, jitted run): every task's
+    `omega_pull_ratio` in every curriculum record is 0.1 (the ratio of norms of one update,
+    averaged over the position's updates), and the run stays finite. In function space the
+    first position's task has no pull (`P` empty) and, where Frank-Wolfe left its row of `B`
+    zero, no basis term either: nothing to hold, its ratio is 0."""
+    cfg = camrl_config(always_curriculum=True, transfer_ratio=0.1, transfer_space=space)
+    cfg = cfg.replace(epochs=3, out=str(tmp_path / space), init="independent")
+    with jax.disable_jit(False):
+        run_dir = train(cfg, env=FakeTaskEnv())
+    records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    curriculum = [r for r in records if r.get("mode") == "curriculum"]
+    assert len(curriculum) == 2
+    for record in curriculum:
+        ratio = np.asarray(record["omega_pull_ratio"])
+        first, later = record["order"][0], record["order"][1:]
+        np.testing.assert_allclose(ratio[later], 0.1, rtol=1e-4)
+        row = np.delete(np.asarray(record["transfer"])[first], first)
+        held = space == "weights" or np.any(row > 0)
+        np.testing.assert_allclose(ratio[first], 0.1 if held else 0.0, rtol=1e-4)
+        assert np.all(np.isfinite(record["actor_loss"]))
+        for position in record["positions"]:  # J at the row Frank-Wolfe returns
+            assert np.isfinite(position["final_value"])

@@ -150,7 +150,7 @@ def test_to_args_rebuilds_the_config():
 
     cfg = TrainConfig(tasks="mt3", epochs=7, overlap=False, progress=False, envs="sync")
     cfg = cfg.replace(camrl=preset("amrl", a=float("inf"), prior="mt10"))
-    cfg = cfg.replace(sac=cfg.sac.__class__(hidden=(8,), lr=1e-3, independent_init=True))
+    cfg = cfg.replace(sac=cfg.sac.__class__(hidden=(8,), lr=1e-3), init="independent")
     args = to_args(cfg)
     assert "--no-overlap" in args and "--camrl.zero-lambdas" in args
     assert run.parse_args(args)[1] == cfg
@@ -159,9 +159,18 @@ def test_to_args_rebuilds_the_config():
 
 def test_help_lists_every_flag_with_its_default():
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / "run.py", ), "--help"],
-        capture_output=True, text=True, timeout=120, env={**os.environ, "COLUMNS": "200"},
-    )  # fmt: skip
+        [
+            sys.executable,
+            str(
+                ROOT / "experiments" / "run.py",
+            ),
+            "--help",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "COLUMNS": "80"},
+    )  # fmt: skip  (80 columns: one column of options, whose text wraps within it)
     assert proc.returncode == 0
     for flag in ("--sac.hidden", "--camrl.kappa", "--ac.n-steps", "--distral.inv-beta"):
         assert flag in proc.stdout

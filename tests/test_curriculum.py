@@ -27,7 +27,7 @@ T, OBS, ACT = 3, 5, 2
 
 
 def setup():
-    sac = make_sac(SACConfig(hidden=(16, 16), batch_size=8, independent_init=True), OBS, ACT)
+    sac = make_sac(SACConfig(hidden=(16, 16), batch_size=8), OBS, ACT, independent_init=True)
     agents = sac.init_stacked(jax.random.key(0), T)
     camrl = init_camrl_state(T)
     camrl = camrl.replace(performance=camrl.performance.at[0, 1].set(3.0).at[0, 2].set(1.0))

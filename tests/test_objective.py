@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from camrl_jax.camrl.objective import (
     objective,
     objective_terms,
     omega,
+    omega_policy_penalty,
     position_inputs,
     select_task,
 )
@@ -144,3 +146,48 @@ def test_first_position_pull_term_is_plain_weight_decay():
     W, B = inp.weights, inp.transfer
     basis = jnp.sum((W[0] - B[1, 0] * w) ** 2) + jnp.sum((W[2] - B[1, 2] * w) ** 2)
     np.testing.assert_allclose(omega(w, 0.0, inp, 0.01), jnp.sum(w**2) + basis, rtol=1e-5)
+
+
+def tiny_policy(params, obs):
+    """A two-layer network `tanh(obs @ w1) @ w2`: `[B, 2] -> [B, 2]`."""
+    return jnp.tanh(obs @ params["w1"]) @ params["w2"]
+
+
+def policy_space_example(trained):
+    """3 tasks' tiny networks (stacked, flattened into `weights`), task 1 training with live
+    parameters that moved from its row, and a batch of 4 states for each task."""
+    rng = np.random.default_rng(5)
+    draw = lambda *shape: jnp.asarray(rng.normal(size=shape), jnp.float32)
+    stacked = {"w1": draw(3, 2, 3), "w2": draw(3, 3, 2)}
+    live = {"w1": stacked["w1"][1] + 0.1, "w2": stacked["w2"][1] - 0.2}
+    weights = jax.vmap(lambda p: jax.flatten_util.ravel_pytree(p)[0])(stacked)
+    transfer = jnp.eye(3).at[0, 1].set(0.03).at[1, 2].set(0.02).at[0, 2].set(0.01)
+    trained = jnp.asarray(trained, bool)
+    inp = OmegaInputs(
+        jnp.int32(1), weights, transfer, trained, ~trained, jnp.array([1.3, 0.7, 0, 0, 0, 0])
+    )
+    obs, states = draw(4, 2), draw(3, 4, 2)
+    return inp._replace(states=states), stacked, live, obs
+
+
+def test_the_function_space_pull_and_basis_term_match_their_formula():
+    """`transfer_space=policy` (SPEC section 6), hand-computed with numpy, task by task."""
+    inp, stacked, live, obs = policy_space_example(trained=(1, 0, 0))  # P = {0}, U = {1, 2}
+    m = lambda p, x: np.tanh(np.asarray(x) @ np.asarray(p["w1"])) @ np.asarray(p["w2"])
+    task = lambda j: {k: v[j] for k, v in stacked.items()}
+    B, X = np.asarray(inp.transfer), np.asarray(inp.states)
+    sq = lambda r: np.mean(np.sum(r**2, axis=-1))
+    pull = sq(m(live, obs) - B[0, 1] * m(task(0), obs))  # Eq. 3 on task 1's states
+    basis = sq(m(task(2), X[2]) - B[0, 2] * m(task(0), X[2]) - B[1, 2] * m(live, X[2]))
+    value = omega_policy_penalty(live, inp, obs, tiny_policy)
+    np.testing.assert_allclose(value, 0.7 * (pull + basis), rtol=1e-5)
+    # only the training task's network receives gradient
+    of_weights = lambda w: omega_policy_penalty(live, inp._replace(weights=w), obs, tiny_policy)
+    np.testing.assert_array_equal(jax.grad(of_weights)(inp.weights), 0.0)
+    assert float(jnp.abs(jax.grad(omega_policy_penalty)(live, inp, obs, tiny_policy)["w1"]).sum())
+
+    # the first position (P empty): no pull, and the basis term targets the others' own actions
+    inp, stacked, live, obs = policy_space_example(trained=(0, 0, 0))
+    basis = sum(sq(m(task(s), X[s]) - B[1, s] * m(live, X[s])) for s in (0, 2))
+    value = omega_policy_penalty(live, inp, obs, tiny_policy)
+    np.testing.assert_allclose(value, 0.7 * basis, rtol=1e-5)

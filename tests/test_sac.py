@@ -36,7 +36,7 @@ def random_batch(seed, lead=(T,)) -> rb.Transition:
 # Every test's SAC: one closure per function, so that a `[jit]` variant compiles each function
 # once for the file (op by op in an `[eager]` variant); `independent_init` only enters `init`.
 SAC = make_sac(TINY_SAC, OBS, ACT)
-INDEPENDENT = make_sac(SACConfig(hidden=TINY_SAC.hidden, independent_init=True), OBS, ACT)
+INDEPENDENT = make_sac(TINY_SAC, OBS, ACT, independent_init=True)
 UPDATE = jax.jit(SAC.update)
 INIT_STACKED = {
     independent: jax.jit(sac.init_stacked, static_argnums=1)
@@ -175,7 +175,7 @@ def l2_regulariser(decoupled: bool) -> ActorRegulariser:
     """`c` and penalty `s ||w||^2` from `reg_inputs = (c, s)` (`reg`)."""
     return ActorRegulariser(
         loss_scale=lambda inputs: inputs[0],
-        penalty=lambda params, inputs: (
+        penalty=lambda params, inputs, obs, policy: (
             inputs[1] * sum(jnp.sum(x**2) for x in jax.tree.leaves(params))
         ),
         decoupled=decoupled,
@@ -189,6 +189,9 @@ def reg(s, c=0.0):
 
 HOOKED = {d: make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(d)) for d in (True, False)}
 HOOKED_UPDATE = {d: jax.jit(sac.update) for d, sac in HOOKED.items()}
+HELD_UPDATE = jax.jit(
+    make_sac(TINY_SAC, OBS, ACT, regulariser=l2_regulariser(True)._replace(ratio=0.1)).update
+)
 
 
 def dead_input_batch(seed) -> rb.Transition:
@@ -248,6 +251,28 @@ def test_regulariser_metrics_and_only_the_actor_moves():
     np.testing.assert_allclose(m3["omega_pull_ratio"], 0.0, atol=1e-7)
     np.testing.assert_allclose(m3["regulariser"], 0.25 * m0["actor_loss"], rtol=1e-5)
     assert "omega_grad_ratio" not in m0
+
+
+def test_a_held_ratio_rescales_the_decoupled_step_to_that_multiple_of_the_policy_gradient():
+    """`camrl.transfer_ratio` (`ActorRegulariser.ratio = 0.1`): the recorded parameter-space
+    ratio is 0.1 whatever the penalty's own strength, and a coordinate without policy gradient
+    moves by `lr * 2 s w` (the unheld step) times `0.1 / (unheld ratio)`; a zero penalty stays
+    zero."""
+    state, lr = initial_state(), TINY_SAC.lr
+    batch, key = dead_input_batch(3), jax.random.key(4)
+    before = kernel_row0(state)
+    for s in (1e-4, 10.0):
+        _, m_free = HOOKED_UPDATE[True](state, batch, key, reg(s))
+        held, m_held = HELD_UPDATE(state, batch, key, reg(s))
+        np.testing.assert_allclose(m_held["omega_pull_ratio"], 0.1, rtol=1e-5)
+        factor = 0.1 / float(m_free["omega_pull_ratio"])
+        expected = before - lr * factor * 2 * s * before  # the decoupled step, held
+        np.testing.assert_allclose(kernel_row0(held), expected, rtol=1e-6)
+        np.testing.assert_allclose(m_held["regulariser"], factor * m_free["regulariser"], rtol=1e-5)
+    zero, m_zero = HELD_UPDATE(state, batch, key, reg(0.0))
+    plain = UPDATE(state, batch, key)[0]
+    chex.assert_trees_all_close(zero.actor_params, plain.actor_params, rtol=1e-5, atol=1e-8)
+    assert float(m_zero["omega_pull_ratio"]) == 0.0
 
 
 def test_tanh_gaussian_log_prob_matches_change_of_variables():

@@ -19,7 +19,7 @@ from camrl_jax.sac import make_multitask_step, make_sac
 
 pytestmark = pytest.mark.pure
 T, OBS, ACT, B = 3, 5, 4, 8
-CFG = SACConfig(hidden=(16, 16), batch_size=B, init_log_alpha=0.3, independent_init=True)
+CFG = SACConfig(hidden=(16, 16), batch_size=B, init_log_alpha=0.3)
 # task 0: all 4 actions valid; task 1: the first 3; task 2: the first 2
 MASKS = np.array([[1, 1, 1, 1], [1, 1, 1, 0], [1, 1, 0, 0]], bool)
 
@@ -37,7 +37,7 @@ def discrete_batch(seed, lead=(T,)) -> rb.Transition:
     )
 
 
-SAC = make_sac(CFG, OBS, ACT, discrete=True)
+SAC = make_sac(CFG, OBS, ACT, discrete=True, independent_init=True)
 UPDATE = jax.jit(SAC.update)  # one compile for every single-task update of the file
 
 

@@ -133,12 +133,13 @@ def make_ac(
     discrete: bool = False,
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
+    independent_init: bool = False,
 ) -> AC:
     """Build the pure functions of `ALGO=ac`; see the module docstring. (Over 80 lines: a
     closure factory whose short nested functions share its arguments and networks.)
 
     - `init(key, num_tasks, action_mask [T, A] | None) -> ACState` `[T, ...]`: one common
-      initialisation broadcast, or independent ones if `sac_cfg.independent_init`;
+      initialisation broadcast, or independent ones with `independent_init` (`init=independent`);
     - `act(state, obs [T, o], keys [T]) -> [T, A]` raw Gaussian samples / `[T]` int32;
     - `env_action(action) -> action` for the environment: clipped to [-1, 1] (continuous);
     - `act_deterministic(state, obs [T, o])`: `clip(mean, -1, 1)` / the most probable valid
@@ -180,7 +181,7 @@ def make_ac(
         )
 
     def init(key: jax.Array, num_tasks: int, action_mask=None) -> ACState:
-        return stack_task_states(init_task, key, num_tasks, sac_cfg.independent_init, action_mask)
+        return stack_task_states(init_task, key, num_tasks, independent_init, action_mask)
 
     def log_prob_and_entropy(actor_params, obs, action, mask):
         """`log pi(a|s)` and `H(pi(.|s))`, both `[n]`: the raw diagonal Gaussian's (continuous)

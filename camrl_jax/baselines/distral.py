@@ -156,6 +156,7 @@ def make_distral_functions(
     discrete: bool = False,
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
+    independent_init: bool = False,
 ) -> Distral:
     """Build Distral's pure functions; see the module docstring and `Distral`. (Over 80 lines: a
     closure factory whose short nested functions share its arguments and networks.)"""
@@ -192,11 +193,9 @@ def make_distral_functions(
 
     def init(key: jax.Array, num_tasks: int, action_mask=None) -> DistralState:
         """Per-task learners as `camrl_jax.sac`'s `init_stacked` (one common initialisation,
-        or independent ones if `independent_init`); pi_0 from its own key."""
+        or independent ones with `independent_init`); pi_0 from its own key."""
         k_tasks, k_pi0 = jax.random.split(key)
-        tasks = stack_task_states(
-            init_task, k_tasks, num_tasks, sac_cfg.independent_init, action_mask
-        )
+        tasks = stack_task_states(init_task, k_tasks, num_tasks, independent_init, action_mask)
         pi0_params = nets.actor.init(k_pi0, jnp.zeros((1, obs_dim), obs_dtype))
         return DistralState(tasks, DistilledState(pi0_params, optimiser.init(pi0_params)))
 
@@ -360,6 +359,7 @@ def make_distral(
     discrete: bool = False,
     image_shape: tuple[int, int, int] | None = None,
     prestrided: bool = False,
+    independent_init: bool = False,
 ) -> Agent:
     """`ALGO=distral` as an `Agent` (`camrl_jax.agent`); see the module docstring.
 
@@ -373,6 +373,7 @@ def make_distral(
         discrete=discrete,
         image_shape=image_shape,
         prestrided=prestrided,
+        independent_init=independent_init,
     )
 
     def make_update(batch_size: int, num_updates: int) -> Callable:

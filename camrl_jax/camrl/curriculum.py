@@ -29,6 +29,7 @@ from camrl_jax.camrl.objective import (
     objective_terms,
     omega_loss_scale,
     omega_penalty,
+    omega_policy_penalty,
     position_inputs,
     select_task,
 )
@@ -88,7 +89,8 @@ def add_task(agents, camrl: CAMRLState, new_agent, replay: rb.ReplayState | None
 class PositionRecord(NamedTuple):
     """What one position reports: `task []`, `candidates [T]` (J of each candidate, inf outside
     U), `terms [6]` and `lambdas [6]` (after Frank-Wolfe), `gaps [M]` and `values [M]` (the
-    Frank-Wolfe gap and objective at each iterate)."""
+    Frank-Wolfe gap and objective at each iterate `b_0..b_{M-1}`, `values[0]` the warm start's)
+    and `final_value []` (the objective at the row it returns, `b_M`)."""
 
     task: jax.Array
     candidates: jax.Array
@@ -96,6 +98,7 @@ class PositionRecord(NamedTuple):
     lambdas: jax.Array
     gaps: jax.Array
     values: jax.Array
+    final_value: jax.Array
 
 
 def position_lambdas(term_stats: RunningStats, cfg: CAMRLConfig, has_prior: bool) -> jax.Array:
@@ -138,9 +141,10 @@ def make_position_step(cfg: CAMRLConfig, has_prior: bool):
             lambda row: objective(task, row, inp, obj_cfg), b0, cfg.radius, cfg.fw_iters, others
         )
         terms = objective_terms(task, b, inp, obj_cfg)
+        final_value = jnp.dot(lambdas, terms)  # J(t*, b_M), as `objective` computes it
         transfer = camrl.transfer.at[task].set(jnp.where(others, b, 1.0))
         camrl = camrl.replace(transfer=transfer, term_stats=update_stats(camrl.term_stats, terms))
-        record = PositionRecord(task, candidates, terms, lambdas, gaps, values)
+        record = PositionRecord(task, candidates, terms, lambdas, gaps, values, final_value)
         return camrl, record, OmegaInputs(task, weights, transfer, trained, untrained, lambdas)
 
     return _jit_counting_traces(step, "the curriculum position step")
@@ -179,30 +183,48 @@ def make_regulariser(cfg: CAMRLConfig) -> ActorRegulariser:
     """`kappa * Omega_t` as the SAC actor update's regulariser (SPEC section 6), `w_t` = the
     flattened actor of the task in training: the policy-loss part scales the loss that Adam
     sees; the parameter-space part is a decoupled step after Adam's update, or (option
-    `omega_through_adam`, the literal form) part of that loss."""
+    `omega_through_adam`, the literal form) part of that loss. `transfer_space=policy`
+    measures that part on mean actions (`omega_policy_penalty`); `transfer_ratio > 0` holds
+    its step's strength."""
+    if cfg.transfer_space == "policy":
+
+        def penalty(params, inputs, obs, policy):
+            return cfg.kappa * omega_policy_penalty(params, inputs, obs, policy)
+    else:
+
+        def penalty(params, inputs, obs, policy):
+            return cfg.kappa * omega_penalty(ravel_pytree(params)[0], inputs)
+
     return ActorRegulariser(
         loss_scale=lambda inputs: cfg.kappa * omega_loss_scale(inputs, cfg.mu1),
-        penalty=lambda params, inputs: cfg.kappa * omega_penalty(ravel_pytree(params)[0], inputs),
+        penalty=penalty,
         decoupled=not cfg.omega_through_adam,
+        ratio=cfg.transfer_ratio,
     )
 
 
-def make_task_step(sac: SAC, batch_size: int, num_updates: int):
+def make_task_step(sac: SAC, batch_size: int, num_updates: int, basis_states: bool = False):
     """Jitted `(agents [T,...], replay, task, key, omega_inputs) -> (agents, metrics)`: `G`
     updates of task `task` alone (a traced index, so no recompiles across tasks), sampling
-    only its buffer; the other tasks' agents are untouched. The agents are donated."""
-    return jax.jit(make_task_update(sac, batch_size, num_updates), donate_argnums=0)
+    only its buffer (with `basis_states`, also a batch of every task's states per update:
+    `OmegaInputs.states`); the other tasks' agents are untouched. The agents are donated."""
+    return jax.jit(make_task_update(sac, batch_size, num_updates, basis_states), donate_argnums=0)
 
 
-def make_task_update(sac: SAC, batch_size: int, num_updates: int):
+def make_task_update(sac: SAC, batch_size: int, num_updates: int, basis_states: bool = False):
     """The pure function that `make_task_step` jits, for use inside larger jitted loops."""
 
     def step(agents, replay: rb.ReplayState, task, key, omega_inputs):
         single = jax.tree.map(lambda x: x[task], agents)
-        one_step = sampled_update(
-            lambda k: rb.sample_task(replay, task, k, batch_size),
-            lambda state, batch, k: sac.update(state, batch, k, omega_inputs),
-        )
+
+        def update(state, batch, k):
+            inputs = omega_inputs
+            if basis_states:  # its own stream: the update's keys are those without it
+                keys = jax.random.split(jax.random.fold_in(k, 1), replay.size.shape[0])
+                inputs = inputs._replace(states=rb.sample(replay, keys, batch_size).obs)
+            return sac.update(state, batch, k, inputs)
+
+        one_step = sampled_update(lambda k: rb.sample_task(replay, task, k, batch_size), update)
         single, metrics = scan_updates(one_step, single, key, num_updates)
         agents = jax.tree.map(lambda xs, x: xs.at[task].set(x), agents, single)
         return agents, metrics

@@ -17,6 +17,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
 
 from camrl_jax.camrl.ranking import hard_rank, soft_rank
 
@@ -132,7 +133,9 @@ class OmegaInputs(NamedTuple):
     """What `Omega_t` needs besides `w_t`: all traced, fixed during the position's training.
 
     `task []`, `weights [T, P]` (flattened actors, treated as constants), `transfer [T, T]`,
-    `trained [T]`, `untrained [T]`, `lambdas [6]` (only lambda0 and lambda1 are used).
+    `trained [T]`, `untrained [T]`, `lambdas [6]` (only lambda0 and lambda1 are used);
+    `states [T, B, o]`, a batch of each task's replay states drawn at every update
+    (`camrl.transfer_space=policy` only, else None).
     """
 
     task: jax.Array
@@ -141,6 +144,7 @@ class OmegaInputs(NamedTuple):
     trained: jax.Array
     untrained: jax.Array
     lambdas: jax.Array
+    states: jax.Array | None = None
 
 
 def omega(w_t: jax.Array, policy_loss: jax.Array, inp: OmegaInputs, mu1: float) -> jax.Array:
@@ -169,4 +173,35 @@ def omega_penalty(w_t: jax.Array, inp: OmegaInputs) -> jax.Array:
     pull = jnp.sum((w_t - base[t]) ** 2)
     resid = weights - base - row[:, None] * w_t[None, :]
     basis = jnp.sum(jnp.where((inp.untrained & others)[:, None], resid, 0.0) ** 2)
+    return inp.lambdas[1] * (pull + basis)
+
+
+def omega_policy_penalty(actor_params, inp: OmegaInputs, obs: jax.Array, policy) -> jax.Array:
+    """`Omega_t`'s parameter-space part measured on what the actors do (`camrl.transfer_space
+    = policy`, SPEC section 6): with `m_j(x) = policy(actor_j, x)` `[B, A]` (the pre-squashing
+    mean action, or the logits) and every other actor stop-gradient,
+    `lambda1 (E_{x ~ D_t} ||m_t(x) - sum_{j in P} B_jt m_j(x)||^2
+    + sum_{s in U - t} E_{x ~ D_s} ||m_s(x) - sum_{j in P} B_js m_j(x) - B_ts m_t(x)||^2)`,
+    `obs [B, o]` task t's batch, `inp.states [T, B, o]` each task's. The pull is 0 with `P`
+    empty (it has no target). Costs `T^2` forward passes of a batch per update."""
+    t, num_tasks = inp.task, inp.transfer.shape[0]
+    tasks = jnp.arange(num_tasks)
+    others = tasks != t
+    unravel = ravel_pytree(actor_params)[1]
+    actors = jax.vmap(unravel)(jax.lax.stop_gradient(inp.weights))  # every task's actor
+    sq_norm = lambda x: jnp.mean(jnp.sum(x**2, axis=-1), axis=-1)  # E_x ||.||^2
+    column = jnp.where(inp.trained, inp.transfer[:, t], 0.0)  # B_jt, j in P
+    m_on_t = jax.vmap(policy, in_axes=(0, None))(actors, obs)  # [T, B, A]
+    pull = sq_norm(policy(actor_params, obs) - jnp.einsum("j,jba->ba", column, m_on_t))
+    pull = jnp.where(jnp.any(inp.trained), pull, 0.0)
+    on_states = lambda params: jax.vmap(policy, in_axes=(None, 0))(params, inp.states)
+    m_all = jax.vmap(on_states)(actors)  # [T_j, T_s, B, A]: m_j on task s's states
+    basis_of = jnp.where(inp.trained[:, None], inp.transfer, 0.0)  # B_js, j in P
+    row = jnp.where(others, inp.transfer[t], 0.0)  # B_ts
+    resid = (
+        m_all[tasks, tasks]
+        - jnp.einsum("js,jsba->sba", basis_of, m_all)
+        - row[:, None, None] * on_states(actor_params)
+    )
+    basis = jnp.sum(jnp.where(inp.untrained & others, sq_norm(resid), 0.0))
     return inp.lambdas[1] * (pull + basis)

@@ -75,13 +75,14 @@ class CAMRLSchedule:
         self.sac = sac = make_sac(None)
         task_sac = make_sac(make_regulariser(c))
         num_updates = cfg.update_every * cfg.updates_per_step
+        basis_states = c.transfer_space == "policy"  # Omega on every task's replay states
         self._position = make_position_step(c, has_prior=bool(c.prior))
         self.task = TaskTraining(
             sac,
             act=jax.jit(self._act_one),
             insert=jax.jit(rb.insert_task, donate_argnums=0),
-            step=make_task_step(task_sac, cfg.sac.batch_size, num_updates),
-            update=make_task_update(task_sac, cfg.sac.batch_size, num_updates),
+            step=make_task_step(task_sac, cfg.sac.batch_size, num_updates, basis_states),
+            update=make_task_update(task_sac, cfg.sac.batch_size, num_updates, basis_states),
         )
         self._act_deterministic = jax.jit(
             lambda state, policy, task, obs: sac.act_deterministic(
