@@ -1,7 +1,8 @@
 """The paper's CAMRL figures, drawn from a CAMRL run's records (or, for Figure 2, computed):
 `transfer_rank` (B - I beside the mutual-evaluation rank matrix PR, Figure 4), `i_mul_curves`
 (I_mul and its three terms), `frank_wolfe_convergence` (objective and gap per Frank-Wolfe
-iteration, the appendix figure), `soft_rank_curves` (the tanh rank function for several d,
+iteration, the appendix figure; `frank_wolfe_progress` counts, over every position, how often
+it ends above its warm start), `soft_rank_curves` (the tanh rank function for several d,
 Figure 2) and `diagnostic_curves` (what Omega does to the actors: their squared norms, dead
 units and Omega's gradient ratio per task, for CAMRL and SAC runs alike). Each takes a run or
 seeds of one run: `i_mul_curves` and `diagnostic_curves` draw the mean over the seeds,
@@ -238,6 +239,44 @@ def frank_wolfe_convergence(runs, out: Path, max_positions: int = 8, name=None) 
         title(fig, f"{name or run.algo}: Frank-Wolfe convergence, {shown}", runs)
         save(fig, out)
     return result
+
+
+def frank_wolfe_progress(runs) -> dict:
+    """Frank-Wolfe's progress at every curriculum position of every seed of `runs` (issue 28):
+    `J(b_0)` (the warm start, `values[0]`), `J(b_M)` (the row it returns, `final_value`) and
+    the best iterate's. Keys: `positions`; `ends_above_start` (`J(b_M) > J(b_0)`) and its
+    `_fraction`; `best_is_start` (no iterate below the warm start); `first_step_up` (`J(b_1) >
+    J(b_0)`: the first step, `gamma_0 = 1`, jumps to a vertex whatever `b_0` was) and
+    `first_step_up_of_ends_above`; the medians over positions of `J(b_M) - J(b_0)` and of
+    `J(b_best) - J(b_0)`; `without_final_value`, positions recorded before `final_value`
+    existed (skipped). Plain numbers (JSON)."""
+    start, end, best, first, skipped = [], [], [], [], 0
+    for run in as_runs(runs):
+        for record in run.records:
+            for p in record.get("positions") or []:
+                if p.get("final_value") is None:
+                    skipped += 1
+                    continue
+                values = np.asarray(p["values"], float)
+                start.append(values[0])
+                end.append(float(p["final_value"]))
+                best.append(min(values.min(), end[-1]))
+                first.append(len(values) > 1 and values[1] > values[0])
+    start, end, best = (np.asarray(x, float) for x in (start, end, best))
+    first = np.asarray(first, bool)
+    above = end > start
+    median = lambda x: float(np.median(x)) if len(x) else None
+    return {
+        "positions": len(start),
+        "ends_above_start": int(above.sum()),
+        "ends_above_start_fraction": float(above.mean()) if len(start) else None,
+        "best_is_start": int((best >= start).sum()),
+        "first_step_up": int(first.sum()),
+        "first_step_up_of_ends_above": int((first & above).sum()),
+        "median_end_minus_start": median(end - start),
+        "median_best_minus_start": median(best - start),
+        "without_final_value": skipped,
+    }
 
 
 # --- 5. the soft rank for several d ---------------------------------------------------------

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import math
 import os
 import sys
@@ -41,6 +42,7 @@ from camrl_figures import (  # noqa: F401  (part of this module's interface)
     TERM_LABELS,
     diagnostic_curves,
     frank_wolfe_convergence,
+    frank_wolfe_progress,
     i_mul_curves,
     performance_rank,
     soft_rank_curves,
@@ -263,6 +265,7 @@ def make_figures(
     if any("positions" in r for r in first.records):
         paths["frank_wolfe"] = out_dir / "frank_wolfe.png"
         frank_wolfe_convergence(runs, paths["frank_wolfe"], name=name)
+        (out_dir / "frank_wolfe_progress.json").write_text(json.dumps(frank_wolfe_progress(runs)))
     else:
         print(f"{first.path}: no curriculum epoch; skipping the Frank-Wolfe figure")
     return paths

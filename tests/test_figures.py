@@ -64,6 +64,7 @@ def camrl_record(rng, epoch: int, num: int, evaluate: bool) -> dict:
                 "lambdas": rng.uniform(size=6).tolist(),
                 "gaps": [*rng.uniform(1e-3, 1.0, 4).tolist(), 0.0],  # a zero gap on log scale
                 "values": rng.normal(-10, 2, 5).tolist(),
+                "final_value": float(rng.normal(-10, 2)),
                 "metrics": {"actor_loss": -1.0},
             }
             for t in order
@@ -247,6 +248,32 @@ def test_frank_wolfe_arrays_are_recorded_positions(seeds, tmp_path, undrawn):
         np.testing.assert_allclose(result["values"][k], position["values"])
     few = figures.frank_wolfe_convergence(seeds[0], tmp_path / "fw3.png", max_positions=3)
     assert len(few["epochs"]) == 3
+
+
+def test_frank_wolfe_progress_counts_every_position_of_every_seed(seeds, tmp_path):
+    """Warm start `values[0]` against the returned row's `final_value`, position by position;
+    `make_figures` writes the same numbers to `frank_wolfe_progress.json`."""
+    found = [p for s in seeds[:2] for r in records(s) for p in r.get("positions", [])]
+    start = [p["values"][0] for p in found]
+    end = [p["final_value"] for p in found]
+    best = [min([*p["values"], p["final_value"]]) for p in found]
+    result = camrl_figures.frank_wolfe_progress(seeds[:2])
+    assert result["positions"] == len(found) == 24 and result["without_final_value"] == 0
+    assert result["ends_above_start"] == sum(e > s for s, e in zip(start, end))
+    assert result["best_is_start"] == sum(b >= s for s, b in zip(start, best))
+    assert result["first_step_up"] == sum(p["values"][1] > p["values"][0] for p in found)
+    np.testing.assert_allclose(result["median_end_minus_start"], np.median(np.subtract(end, start)))
+    figures.make_figures(seeds[:2], tmp_path / "figs")
+    assert json.loads((tmp_path / "figs" / "frank_wolfe_progress.json").read_text()) == result
+    lines = (seeds[0] / "metrics.jsonl").read_text().splitlines()  # recorded before the key
+    older = [json.loads(x) for x in lines]
+    for r in older:
+        for p in r.get("positions", []):
+            del p["final_value"]
+    (seeds[0] / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in older))
+    result = camrl_figures.frank_wolfe_progress(seeds[:1])
+    assert (result["positions"], result["without_final_value"]) == (0, 12)
+    assert result["ends_above_start_fraction"] is None
 
 
 def test_sac_run_skips_the_camrl_figures(tmp_path, capsys):
