@@ -18,6 +18,7 @@ ALGOS = ("camrl", "sac", "ac", "mtsac", "mhsac", "pcgrad", "distral", "softmodul
 ENV_STRATEGIES = ("async", "sync")
 INITS = ("shared", "independent")  # `TrainConfig.init`
 TRANSFER_SPACES = ("weights", "policy")  # `CAMRLConfig.transfer_space`
+FW_STEPS = ("classic", "warm")  # `CAMRLConfig.fw_step` (camrl_jax.camrl.frank_wolfe)
 # Training curricula of a suite's tasks: "" = the suite's default (MiniGrid: mrcl, else none).
 CURRICULA = ("", "mrcl", "none")
 # The replay buffer may use at most this much memory by default (all tasks together).
@@ -93,6 +94,9 @@ class CAMRLConfig:
     kappa: float = 0.01  # weight of Omega_t in the curriculum actor loss (SPEC section 6)
     omega_through_adam: bool = False  # Omega's parameter terms in the loss Adam sees (literal form)
     fw_iters: int = 10  # Frank-Wolfe iterations per position
+    # Frank-Wolfe step: classic gamma_k = 2/(k+2) (SPEC section 5: the first step jumps to a
+    # vertex whatever the warm start) or warm, 2/(k+3) (the warm start keeps a third)
+    fw_step: str = "classic"
     weights: str = "kendall"  # lambda_k: 'kendall' (uncertainty) or 'fixed' (the fallback)
     zero_lambdas: tuple[int, ...] = ()  # ablations: these lambda_k are forced to 0
     always_curriculum: bool = False  # no mode switch: every post-warm-up epoch is curriculum
@@ -307,6 +311,7 @@ def _validate_camrl(c: CAMRLConfig) -> None:
     for name in ("c", "d", "mu1", "mu2", "kappa", "transfer_ratio"):
         _positive(f"camrl.{name}", getattr(c, name), allow_zero=True)
     _choice("camrl.transfer_space", c.transfer_space, TRANSFER_SPACES)
+    _choice("camrl.fw_step", c.fw_step, FW_STEPS)
     if c.transfer_ratio and c.omega_through_adam:
         raise ConfigError(
             f"invalid camrl.transfer_ratio={c.transfer_ratio!r} with camrl.omega_through_adam: "

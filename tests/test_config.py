@@ -59,6 +59,10 @@ def test_config_differences_compare_as_config_json_stores_them():
             "invalid camrl.transfer_ratio=-0.1; it must be a finite number >= 0",
         ),
         (
+            {"camrl": CAMRLConfig(fw_step="line")},
+            "unknown camrl.fw_step 'line'; valid choices: classic, warm",
+        ),
+        (
             {"camrl": CAMRLConfig(transfer_ratio=0.1, omega_through_adam=True)},
             "invalid camrl.transfer_ratio=0.1 with camrl.omega_through_adam",
         ),

@@ -99,6 +99,19 @@ def test_fw_linear_objective_by_hand():
     np.testing.assert_allclose(values, [-0.03, -0.15, -0.15], atol=1e-7)
 
 
+def test_fw_warm_step_rule_keeps_a_third_of_the_warm_start_by_hand():
+    """`camrl.fw_step=warm`, `gamma_k = 2 / (k + 3)`: on the linear objective above
+    `b_1 = b_0 / 3 + (2/3) s`, `b_2 = b_1 / 2 + s / 2`; an unknown rule is refused."""
+    c, b0 = jnp.array([1.0, -2.0, -3.0]), jnp.array([0.01, 0.02, 0.0])
+    s = jnp.array([0.0, 0.0, RADIUS])
+    b, _, values = frank_wolfe_trace(functools.partial(jnp.dot, c), b0, RADIUS, 2, None, "warm")
+    b1 = b0 / 3 + 2 * s / 3
+    np.testing.assert_allclose(b, b1 / 2 + s / 2, atol=1e-8)
+    np.testing.assert_allclose(values, [float(c @ b0), float(c @ b1)], atol=1e-7)
+    with pytest.raises(ValueError, match="unknown Frank-Wolfe step rule 'x'; valid choices"):
+        frank_wolfe_trace(functools.partial(jnp.dot, c), b0, RADIUS, 2, None, "x")
+
+
 @pytest.mark.parametrize("seed, n", [(0, 5), (1, 6), (2, 8)])
 def test_fw_quadratic_feasible_rate_and_gap(seed, n):
     a, y, b0 = random_problem(seed, n)

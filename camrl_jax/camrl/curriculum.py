@@ -138,7 +138,12 @@ def make_position_step(cfg: CAMRLConfig, has_prior: bool):
         others = jnp.arange(weights.shape[0]) != task
         b0 = jnp.where(others, camrl.transfer[task], 0.0)
         b, gaps, values = frank_wolfe_trace(
-            lambda row: objective(task, row, inp, obj_cfg), b0, cfg.radius, cfg.fw_iters, others
+            lambda row: objective(task, row, inp, obj_cfg),
+            b0,
+            cfg.radius,
+            cfg.fw_iters,
+            others,
+            cfg.fw_step,
         )
         terms = objective_terms(task, b, inp, obj_cfg)
         final_value = jnp.dot(lambdas, terms)  # J(t*, b_M), as `objective` computes it

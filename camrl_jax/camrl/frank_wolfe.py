@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from camrl_jax.camrl.ranking import index_set
+from camrl_jax.config import FW_STEPS
 
 Objective = Callable[[jax.Array], jax.Array]
 
@@ -47,9 +48,21 @@ def _lmo(grad: jax.Array, radius: jax.Array, allowed: jax.Array) -> jax.Array:
 
 
 def _solve(
-    f: Objective, b0: jax.Array, radius: jax.Array | float, iters: int, mask: jax.Array | None
+    f: Objective,
+    b0: jax.Array,
+    radius: jax.Array | float,
+    iters: int,
+    mask: jax.Array | None,
+    step_rule: str = "classic",
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """The shared Frank–Wolfe loop: returns `(b_iters, gaps [iters], values [iters])`."""
+    """The shared Frank–Wolfe loop: returns `(b_iters, gaps [iters], values [iters])`.
+    `step_rule`: `classic`, `gamma_k = 2 / (k + 2)` (SPEC section 5: `gamma_0 = 1`, the first
+    step jumps to a vertex), or `warm`, `gamma_k = 2 / (k + 3)` (the warm start counted as the
+    first iterate, so it keeps a third of the weight after the first step)."""
+    if step_rule not in FW_STEPS:
+        valid = ", ".join(FW_STEPS)
+        raise ValueError(f"unknown Frank-Wolfe step rule {step_rule!r}; valid choices: {valid}")
+    first = 2.0 if step_rule == "classic" else 3.0
     b0 = jnp.asarray(b0)
     chex.assert_type(b0, float)
     allowed = index_set(b0, mask)
@@ -62,7 +75,7 @@ def _solve(
         value, g = value_and_grad(b)
         s = _lmo(g, radius, allowed)
         gap = jnp.sum(g * (b - s))  # b - s is 0 outside the mask
-        gamma = 2.0 / (k + 2.0)
+        gamma = 2.0 / (k + first)
         return (b + gamma * (s - b), k + 1.0), (gap, value)
 
     # k lives in the carry, not in `xs`: with jit disabled, slicing `xs` compiles once per step.
@@ -70,22 +83,24 @@ def _solve(
     return b, gaps, values
 
 
-@functools.partial(jax.jit, static_argnames=("f", "iters"))
+@functools.partial(jax.jit, static_argnames=("f", "iters", "step_rule"))
 def frank_wolfe_trace(
     f: Objective,
     b0: jax.Array,
     radius: jax.Array | float = 0.05,
     iters: int = 10,
     mask: jax.Array | None = None,
+    step_rule: str = "classic",
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Frank–Wolfe on Eq. 6 that also records the objective: `(b, gaps, values)`.
 
     Same iteration as `frank_wolfe`; additionally `values[k] = f(b_k)` for `k = 0..iters-1`
     (the iterate before step `k`, as in the paper's appendix convergence figure), computed in
-    the same `value_and_grad` call as the gradient. Shapes: `b0: [n]`, `mask: [n]` or None;
-    returns `b: [n]`, `gaps: [iters]`, `values: [iters]`.
+    the same `value_and_grad` call as the gradient; `step_rule` as `_solve` (the option
+    `camrl.fw_step`). Shapes: `b0: [n]`, `mask: [n]` or None; returns `b: [n]`, `gaps:
+    [iters]`, `values: [iters]`.
     """
-    return _solve(f, b0, radius, iters, mask)
+    return _solve(f, b0, radius, iters, mask, step_rule)
 
 
 @functools.partial(jax.jit, static_argnames=("f", "iters"))
