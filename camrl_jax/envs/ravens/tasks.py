@@ -1,0 +1,94 @@
+"""Ravens' tasks, each a `reset(world, rng) -> Scene` with the numbers of `RAVENS.md` section 1
+(objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1) and
+align-box-corner (1.4).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+
+from camrl_jax.envs.ravens.goals import NO_SYMMETRY, GoalStep, Progress
+from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
+
+
+class SceneError(RuntimeError):
+    """`World.random_pose` found no room: the scene is drawn again."""
+
+
+class Scene(NamedTuple):
+    """What a reset built: the goal bookkeeping and, for the observation, the goal objects, the
+    target poses, the zones `[(pose, size)]` and the distractors."""
+
+    progress: Progress
+    objects: list
+    targets: list
+    zones: list
+    distractors: list
+
+
+class Task(NamedTuple):
+    """A task: its `reset` and Ravens' `max_steps`."""
+
+    reset: Callable[[World, np.random.Generator], Scene]
+    max_steps: int
+
+
+def _free_pose(world: World, rng, size):
+    pose = world.random_pose(rng, size)
+    if pose is None:
+        raise SceneError(f"no free pose for a footprint of {tuple(size)}")
+    return pose
+
+
+# block-insertion: an L-block of two boxes, into a fixed L-shaped slot of 2 mm walls
+ELL_BOXES = [((0.08, 0.03, 0.04), (0.025, 0.0, 0.0)), ((0.03, 0.08, 0.0399), (0.0, 0.025, 0.0))]
+FIXTURE_WALLS = [  # (size, offset): 2 mm walls 4 cm tall outlining the slot, and its pad
+    ((0.1, 0.002, 0.04), (0.025, -0.025, 0.0)),
+    ((0.05, 0.002, 0.04), (0.0, 0.075, 0.0)),
+    ((0.05, 0.002, 0.04), (0.05, 0.025, 0.0)),
+    ((0.002, 0.105, 0.04), (-0.025, 0.025, 0.0)),
+    ((0.002, 0.055, 0.04), (0.025, 0.05, 0.0)),
+    ((0.002, 0.055, 0.04), (0.075, 0.0, 0.0)),
+    ((0.02, 0.02, 0.001), (0.0, 0.0, -0.02)),
+]
+
+
+def block_insertion(world: World, rng) -> Scene:
+    """1.1: the L-block (0.1 kg, friction 0.3) onto the fixture's pose, yaw checked in full."""
+    size = (0.1, 0.1, 0.04)
+    sizes, offsets = zip(*ELL_BOXES)
+    block = world.compound(sizes, offsets, _free_pose(world, rng, size), 0.1, 0.3)
+    sizes, offsets = zip(*FIXTURE_WALLS)
+    target = _free_pose(world, rng, size)
+    world.compound(sizes, offsets, target, mass=0.0, bounds=size)
+    goal = GoalStep([(block, NO_SYMMETRY)], np.ones((1, 1)), [target], False, True, "pose", [], 1.0)
+    return Scene(Progress([goal]), [block], [target], [], [])
+
+
+def align_box_corner(world: World, rng) -> Scene:
+    """1.4: a box of random size onto one of the 4 poses that put a corner on the marker."""
+    size = (*rng.uniform(0.05, 0.15, 2), rng.uniform(0.01, 0.06))
+    corner = _free_pose(world, rng, (size[0], size[1], 0.0))
+    world.marker((size[0], size[1], 0.001), corner)
+    box = world.box(size, _free_pose(world, rng, size), mass=0.1, friction=1.0)
+    yaw = quaternion_yaw(corner[1])
+    flipped = (corner[0], yaw_quaternion(yaw + math.pi))
+    shift = ((size[0] - size[1]) / 2, (size[1] - size[0]) / 2, 0.0)
+    p = world.p
+    turned = [
+        p.multiplyTransforms(*corner, shift, yaw_quaternion(turn))
+        for turn in (math.pi / 2, 3 * math.pi / 2)
+    ]
+    targets = [corner, *turned, flipped]  # Ravens' order
+    goal = GoalStep([(box, NO_SYMMETRY)], np.ones((1, 4)), targets, False, True, "pose", [], 1.0)
+    return Scene(Progress([goal]), [box], targets, [], [])
+
+
+TASKS: dict[str, Task] = {
+    "block-insertion": Task(block_insertion, max_steps=3),
+    "align-box-corner": Task(align_box_corner, max_steps=3),
+}

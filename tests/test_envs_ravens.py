@@ -1,0 +1,135 @@
+"""Ravens on PyBullet (`camrl_jax/envs/ravens`): the reward against hand-made poses (RAVENS.md
+section 5, check 3), the floating suction primitive, and the tasks built so far solved by
+their goal (one oracle move)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from camrl_jax.envs.ravens.goals import (
+    NO_SYMMETRY,
+    GoalStep,
+    Progress,
+    is_match,
+    object_points,
+)
+from camrl_jax.envs.ravens.tasks import TASKS
+from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
+
+
+@pytest.fixture
+def world():
+    w = World()
+    yield w
+    w.close()
+
+
+def at(x, y, yaw=0.0, z=0.02):
+    return (x, y, z), yaw_quaternion(yaw)
+
+
+def test_is_match_on_ravens_own_examples():
+    """A pyramid block (symmetry pi/2) at 90 + 10 deg matches and 20 deg off does not; the kit
+    star (symmetry 2 pi / 5) at 72 deg matches; a red block 4.9 cm from a bowl matches at the
+    bowl's 5 cm tolerance with yaw ignored; 1.1 cm off fails at the default tolerance."""
+    target = at(0.5, 0.0)
+    assert is_match(at(0.5, 0.0, math.radians(100)), target, math.pi / 2)
+    assert not is_match(at(0.5, 0.0, math.radians(20)), target, math.pi / 2)
+    assert is_match(at(0.5, 0.0, math.radians(72)), target, 2 * math.pi / 5)
+    assert is_match(at(0.549, 0.0, 2.0), target, 0.0, pos_eps=0.05)
+    assert not is_match(at(0.511, 0.0), target, NO_SYMMETRY)
+    assert not is_match(at(0.5, 0.0, math.radians(16)), target, NO_SYMMETRY)
+
+
+def test_object_points_are_ravens_2_cm_grid():
+    """1 point for a 1 cm block, 2 x 2 x 2 for a 4 cm cube, 5 x 3 x 3 for a palletizing box."""
+    assert object_points((0.01, 0.01, 0.01)).shape == (3, 1)
+    assert object_points((0.04, 0.04, 0.04)).shape == (3, 8)
+    assert object_points((0.09, 0.0567, 0.0567)).shape == (3, 45)
+    np.testing.assert_allclose(object_points((0.01, 0.01, 0.01))[:, 0], -0.005)
+
+
+def test_reward_increments_go_negative_and_finished_steps_stay_locked_in(world):
+    """Two pose steps of 0.5 each (two boxes, 0.25 per box): a box on its target earns its
+    share; leaving it again gives the share back (a negative increment); a finished step is
+    popped and never revisited."""
+    a = world.box((0.04,) * 3, at(0.4, 0.0))
+    b = world.box((0.04,) * 3, at(0.6, 0.0))
+    targets = [at(0.4, 0.2), at(0.6, 0.2)]
+    steps = [
+        GoalStep([(a, 0.0), (b, 0.0)], np.eye(2), targets, False, True, "pose", [], 0.5),
+        GoalStep([(a, 0.0)], np.ones((1, 1)), [at(0.5, -0.3)], False, True, "pose", [], 0.5),
+    ]
+    progress = Progress(list(steps))
+    move = lambda body, pose: world.p.resetBasePositionAndOrientation(
+        body, *pose, physicsClientId=world.client
+    )
+    assert progress.reward(world) == 0.0
+    move(a, targets[0])
+    assert progress.reward(world) == pytest.approx(0.25)
+    move(a, at(0.4, 0.0))
+    assert progress.reward(world) == pytest.approx(-0.25)
+    move(a, targets[0]), move(b, targets[1])
+    assert progress.reward(world) == pytest.approx(0.5) and len(progress.goals) == 1
+    move(b, at(0.6, 0.0))  # the finished step is not looked at again
+    move(a, at(0.5, -0.3))
+    assert progress.reward(world) == pytest.approx(0.5) and progress.done()
+    assert progress.rewards == pytest.approx(1.0) and progress.reward(world) == 0.0
+
+
+def test_zone_reward_is_the_fraction_of_points_inside(world):
+    """A 4 cm cube (8 points) half over a zone's edge: 4 of 8 points inside."""
+    cube = world.box((0.04,) * 3, at(0.5, 0.05))
+    zone = (at(0.5, 0.0, z=0.0), (0.1, 0.1))
+    goal = GoalStep([(cube, 0.0)], np.ones((1, 1)), [], False, False, "zone", [zone], 1.0)
+    assert Progress([goal]).step_reward(world) == pytest.approx(0.5)
+
+
+def test_the_suction_moves_a_box_and_turns_it(world):
+    """Picked off-centre, placed with theta: the grip keeps the pick point's offset, so the box
+    lands with its centre at place + the offset turned by theta; an empty pick and a fixed
+    body's pick move nothing."""
+    box = world.box((0.04, 0.06, 0.04), at(0.4, 0.1))
+    wall = world.box((0.05, 0.05, 0.05), at(0.6, -0.2, z=0.025), mass=0.0)
+    world.settle()
+    assert world.pick_place((0.4, 0.11), (0.6, 0.2), math.pi / 2)
+    position, orientation = world.pose(box)
+    # the centre, (0, -1 cm) from the pick point, turned by pi / 2: (+1 cm, 0) from the place
+    np.testing.assert_allclose(position[:2], (0.6 + 0.01, 0.2), atol=2e-3)
+    assert quaternion_yaw(orientation) == pytest.approx(math.pi / 2, abs=0.02)
+    assert position[2] == pytest.approx(0.02, abs=2e-3)  # on the table
+    before = world.pose(box)
+    assert not world.pick_place((0.3, -0.4), (0.5, 0.0), 0.0)  # nothing there
+    assert not world.pick_place((0.6, -0.2), (0.5, 0.0), 0.0)  # fixed
+    np.testing.assert_allclose(world.pose(box)[0], before[0], atol=1e-4)
+    assert world.pose(wall)[0] == pytest.approx((0.6, -0.2, 0.025))
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_each_task_is_solved_by_one_move_onto_its_nearest_target(world, name):
+    """Over 5 seeds: a scene inside the workspace, and one pick at the object's origin placed
+    on the nearest target with the yaw difference earns the whole reward and ends the task.
+    The same seed and actions give the same poses."""
+    task = TASKS[name]
+    finals = {}
+    for seed in (0, 1, 2, 3, 4, 0):
+        world.reset()
+        scene = task.reset(world, np.random.default_rng(seed))
+        world.settle()
+        (obj,) = scene.objects
+        position, orientation = world.pose(obj)
+        assert 0.25 < position[0] < 0.75 and -0.5 < position[1] < 0.5
+        target = min(scene.targets, key=lambda t: math.dist(t[0][:2], position[:2]))
+        theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation)
+        assert world.pick_place(position[:2], target[0][:2], theta)
+        assert scene.progress.reward(world) == pytest.approx(1.0)
+        assert scene.progress.done() and task.max_steps == 3
+        final = world.pose(obj)
+        if seed in finals:
+            assert final == finals[seed]  # deterministic
+        finals[seed] = final
