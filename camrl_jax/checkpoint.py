@@ -31,7 +31,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from camrl_jax import distributed
-from camrl_jax.config import config_differences
+from camrl_jax.config_diff import config_differences
 
 COMMIT_FILE = "commit_success.txt"  # what orbax writes last, before the rename
 TRASH = ".trash"  # old steps are renamed here, then deleted
@@ -284,7 +284,7 @@ def check_compatible(
     """Raise `CheckpointMismatchError` naming every field (dotted: `sac.batch_size`) whose value
     differs between the checkpoint's config and this run's, except `ignore`d fields (a name
     ignores its sub-fields too; a resume ignores `config.RESUMABLE_FIELDS`);
-    `camrl_jax.config.config_differences` compares them (a field the checkpoint lacks takes
+    `camrl_jax.config_diff.config_differences` compares them (a field the checkpoint lacks takes
     its value in `defaults`)."""
     differ = [
         f"{name}: saved {saved!r}, now {now!r}"

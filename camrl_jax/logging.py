@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from camrl_jax.config import config_fields
+from camrl_jax.config_diff import config_fields
 
 PROVENANCE_PACKAGES = (
     "jax",

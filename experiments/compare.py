@@ -43,7 +43,8 @@ from tables import (
 )
 
 from camrl_jax.aggregate import BOOTSTRAP_REPS
-from camrl_jax.config import TrainConfig, config_differences, config_fields
+from camrl_jax.config import TrainConfig
+from camrl_jax.config_diff import config_differences, config_fields
 from camrl_jax.run_dir import set_aside_if_unresumable
 
 

@@ -265,6 +265,7 @@ def make_figures(
     if any("positions" in r for r in first.records):
         paths["frank_wolfe"] = out_dir / "frank_wolfe.png"
         frank_wolfe_convergence(runs, paths["frank_wolfe"], name=name)
+        out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "frank_wolfe_progress.json").write_text(json.dumps(frank_wolfe_progress(runs)))
     else:
         print(f"{first.path}: no curriculum epoch; skipping the Frank-Wolfe figure")

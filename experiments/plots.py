@@ -17,7 +17,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.ticker import MaxNLocator
 
-from camrl_jax.config import config_differences
+from camrl_jax.config_diff import config_differences
 
 STYLE = {
     "font.size": 11,

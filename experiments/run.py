@@ -168,7 +168,8 @@ def claim_seed_group(configs: list) -> Path | None:
     seeds are asked for than it has. One seed whose OUT is a seed group is refused too."""
     from camrl_jax import distributed
     from camrl_jax.cli import SEED_GROUP_FILE, seed_group
-    from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, config_differences, validate
+    from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, validate
+    from camrl_jax.config_diff import config_differences
     from camrl_jax.envs import TASK_SETS
     from camrl_jax.logging import write_json
     from camrl_jax.run_dir import is_run_dir
@@ -218,7 +219,8 @@ def finished(cfg) -> bool:
     """Whether the run in `cfg.out` has trained its `cfg.epochs` epochs with `cfg`'s settings
     (`config.RESUMABLE_FIELDS` aside): a resumed seed group skips it."""
     from camrl_jax.cli import stored_run_config
-    from camrl_jax.config import RESUMABLE_FIELDS, config_differences
+    from camrl_jax.config import RESUMABLE_FIELDS
+    from camrl_jax.config_diff import config_differences
     from camrl_jax.run_dir import latest_epoch
 
     if latest_epoch(Path(cfg.out)) != cfg.epochs:

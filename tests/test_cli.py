@@ -209,7 +209,8 @@ def test_out_alone_takes_the_stored_configuration(tmp_path):
     changes it (train() then names the mismatch, or accepts a resumable field like epochs)."""
     import json
 
-    from camrl_jax.config import TrainConfig, config_fields, preset
+    from camrl_jax.config import TrainConfig, preset
+    from camrl_jax.config_diff import config_fields
 
     stored = TrainConfig(tasks="mt3", algo="sac", epochs=30, camrl=preset("a_inf"))
     run_dir = tmp_path / "run"

@@ -9,14 +9,8 @@ import math
 
 import pytest
 
-from camrl_jax.config import (
-    ABSENT,
-    CAMRLConfig,
-    ConfigError,
-    TrainConfig,
-    config_differences,
-    validate,
-)
+from camrl_jax.config import CAMRLConfig, ConfigError, TrainConfig, validate
+from camrl_jax.config_diff import ABSENT, config_differences
 from camrl_jax.logging import to_jsonable
 
 
