@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from camrl_jax.envs.ravens.env import RavensEnv, action_to_primitive, primitive_to_action
 from camrl_jax.envs.ravens.goals import (
     NO_SYMMETRY,
     GoalStep,
@@ -18,6 +19,7 @@ from camrl_jax.envs.ravens.goals import (
     is_match,
     object_points,
 )
+from camrl_jax.envs.ravens.obs import OBS_DIM
 from camrl_jax.envs.ravens.tasks import TASKS
 from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
 
@@ -133,3 +135,47 @@ def test_each_task_is_solved_by_one_move_onto_its_nearest_target(world, name):
         if seed in finals:
             assert final == finals[seed]  # deterministic
         finals[seed] = final
+
+
+def test_actions_map_onto_the_workspace_and_back():
+    pick, place, theta = action_to_primitive([-1, 1, 1, -1, 0.5])
+    assert pick == (0.25, 0.5) and place == (0.75, -0.5) and theta == pytest.approx(math.pi / 2)
+    action = primitive_to_action((0.4, 0.1), (0.6, -0.2), 3 * math.pi / 2)
+    back = action_to_primitive(action)
+    np.testing.assert_allclose([*back[0], *back[1]], [0.4, 0.1, 0.6, -0.2], atol=1e-6)
+    assert back[2] == pytest.approx(-math.pi / 2, abs=1e-6)  # wrapped to (-pi, pi]
+
+
+@pytest.mark.parametrize("name", list(TASKS))
+def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
+    """Wasted picks (empty table) until `max_steps` truncate with reward 0; the goal's move
+    terminates with reward 1 and success; the observation is `OBS_DIM` finite numbers whose
+    first row is the goal object; the same seed and actions give the same observations."""
+    env = RavensEnv(name)
+    try:
+        runs = []
+        for _ in range(2):
+            obs, info = env.reset(seed=3)
+            seen = [obs]
+            assert obs.shape == (OBS_DIM,) and np.all(np.isfinite(obs)) and not info["success"]
+            assert obs[:2].tolist() == [1.0, 1.0]  # valid, a goal object
+            wasted = primitive_to_action((0.26, -0.49), (0.5, 0.0), 0.0)
+            for t in range(env.task.max_steps):
+                obs, reward, terminated, truncated, info = env.step(wasted)
+                seen.append(obs)
+                assert reward == 0.0 and not terminated
+                assert truncated == (t == env.task.max_steps - 1)
+            runs.append(np.stack(seen))
+        np.testing.assert_array_equal(runs[0], runs[1])
+        env.reset(seed=4)
+        (body,) = env.scene.objects
+        position, orientation = env.world.pose(body)
+        target = min(env.scene.targets, key=lambda t: math.dist(t[0][:2], position[:2]))
+        theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation)
+        _, reward, terminated, _, info = env.step(
+            primitive_to_action(position[:2], target[0][:2], theta)
+        )
+        assert terminated and reward == pytest.approx(1.0) and info["success"]
+        assert info["score"] == pytest.approx(1.0)
+    finally:
+        env.close()

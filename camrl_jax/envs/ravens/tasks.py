@@ -21,13 +21,22 @@ class SceneError(RuntimeError):
 
 class Scene(NamedTuple):
     """What a reset built: the goal bookkeeping and, for the observation, the goal objects, the
-    target poses, the zones `[(pose, size)]` and the distractors."""
+    target poses, the zones `[(pose, size)]`, the distractors, and which objects and targets
+    belong together (`groups [n_objects]`, `target_groups [n_targets]`; default: all one)."""
 
     progress: Progress
     objects: list
     targets: list
     zones: list
     distractors: list
+    groups: tuple = ()
+    target_groups: tuple = ()
+
+    def group(self, k: int) -> int:
+        return self.groups[k] if self.groups else 0
+
+    def target_group(self, k: int) -> int:
+        return self.target_groups[k] if self.target_groups else 0
 
 
 class Task(NamedTuple):
