@@ -112,26 +112,48 @@ def test_the_suction_moves_a_box_and_turns_it(world):
     assert world.pose(wall)[0] == pytest.approx((0.6, -0.2, 0.025))
 
 
+MAX_STEPS = {"block-insertion": 3, "align-box-corner": 3, "stack-block-pyramid": 12}
+OBJECT_REWARDS = {"block-insertion": [1.0], "align-box-corner": [1.0],
+                  "stack-block-pyramid": [1 / 6] * 6}  # fmt: skip
+
+
+def goal_moves(world, scene):
+    """`(pick xy, place xy, theta)` per object of the scene's goal steps, in order: picked at
+    its origin and placed on the step's nearest free target with the yaw difference (Ravens'
+    oracle with the pick at the object's origin)."""
+    moves = []
+    for step in list(scene.progress.goals):
+        free = list(step.targs)
+        for body, _ in step.objs:
+            position, orientation = world.pose(body)
+            target = min(free, key=lambda t: math.dist(t[0][:2], position[:2]))
+            free.remove(target)
+            theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation)
+            moves.append((body, target, theta))
+    return moves
+
+
 @pytest.mark.parametrize("name", list(TASKS))
-def test_each_task_is_solved_by_one_move_onto_its_nearest_target(world, name):
-    """Over 5 seeds: a scene inside the workspace, and one pick at the object's origin placed
-    on the nearest target with the yaw difference earns the whole reward and ends the task.
-    The same seed and actions give the same poses."""
+def test_each_task_is_solved_by_moving_its_objects_onto_their_targets(world, name):
+    """Over 5 seeds: every object inside the workspace; moving the goal steps' objects onto
+    their targets one pick-and-place each earns each object's share (1/n of its step), and the
+    whole reward at the end; the same seed and moves give the same poses."""
     task = TASKS[name]
+    assert task.max_steps == MAX_STEPS[name]
     finals = {}
     for seed in (0, 1, 2, 3, 4, 0):
         world.reset()
         scene = task.reset(world, np.random.default_rng(seed))
         world.settle()
-        (obj,) = scene.objects
-        position, orientation = world.pose(obj)
-        assert 0.25 < position[0] < 0.75 and -0.5 < position[1] < 0.5
-        target = min(scene.targets, key=lambda t: math.dist(t[0][:2], position[:2]))
-        theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation)
-        assert world.pick_place(position[:2], target[0][:2], theta)
-        assert scene.progress.reward(world) == pytest.approx(1.0)
-        assert scene.progress.done() and task.max_steps == 3
-        final = world.pose(obj)
+        rewards = []
+        for body, target, theta in goal_moves(world, scene):
+            position = world.pose(body)[0]
+            assert 0.25 < position[0] < 0.75 and -0.5 < position[1] < 0.5
+            assert world.pick_place(position[:2], target[0][:2], theta)
+            rewards.append(scene.progress.reward(world))
+        np.testing.assert_allclose(rewards, OBJECT_REWARDS[name], atol=1e-6)
+        assert scene.progress.done() and scene.progress.rewards == pytest.approx(1.0)
+        final = [world.pose(b) for b in scene.objects]
         if seed in finals:
             assert final == finals[seed]  # deterministic
         finals[seed] = final
@@ -148,9 +170,10 @@ def test_actions_map_onto_the_workspace_and_back():
 
 @pytest.mark.parametrize("name", list(TASKS))
 def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
-    """Wasted picks (empty table) until `max_steps` truncate with reward 0; the goal's move
-    terminates with reward 1 and success; the observation is `OBS_DIM` finite numbers whose
-    first row is the goal object; the same seed and actions give the same observations."""
+    """Wasted picks (empty table) until `max_steps` truncate with reward 0; the goal's moves
+    earn their shares and the last terminates with success; the observation is `OBS_DIM`
+    finite numbers whose first row is a goal object; the same seed and actions give the same
+    observations."""
     env = RavensEnv(name)
     try:
         runs = []
@@ -168,14 +191,13 @@ def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
             runs.append(np.stack(seen))
         np.testing.assert_array_equal(runs[0], runs[1])
         env.reset(seed=4)
-        (body,) = env.scene.objects
-        position, orientation = env.world.pose(body)
-        target = min(env.scene.targets, key=lambda t: math.dist(t[0][:2], position[:2]))
-        theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation)
-        _, reward, terminated, _, info = env.step(
-            primitive_to_action(position[:2], target[0][:2], theta)
-        )
-        assert terminated and reward == pytest.approx(1.0) and info["success"]
+        moves = goal_moves(env.world, env.scene)
+        for k, (body, target, theta) in enumerate(moves):
+            position = env.world.pose(body)[0]
+            action = primitive_to_action(position[:2], target[0][:2], theta)
+            _, reward, terminated, _, info = env.step(action)
+            assert reward == pytest.approx(OBJECT_REWARDS[name][k], abs=1e-6)
+            assert terminated == (k == len(moves) - 1) == info["success"]
         assert info["score"] == pytest.approx(1.0)
     finally:
         env.close()

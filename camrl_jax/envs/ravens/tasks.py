@@ -1,6 +1,6 @@
 """Ravens' tasks, each a `reset(world, rng) -> Scene` with the numbers of `RAVENS.md` section 1
-(objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1) and
-align-box-corner (1.4).
+(objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1),
+align-box-corner (1.4) and stack-block-pyramid (1.5).
 """
 
 from __future__ import annotations
@@ -97,7 +97,37 @@ def align_box_corner(world: World, rng) -> Scene:
     return Scene(Progress([goal]), [box], targets, [], [])
 
 
+# stack-block-pyramid: 6 cubes in three rows on a fixed base of three panels
+PYRAMID_ROWS = (  # (targets in the base's frame, what the row is worth)
+    (((0.0, -0.05, 0.03), (0.0, 0.0, 0.03), (0.0, 0.05, 0.03)), 1 / 2),
+    (((0.0, -0.025, 0.08), (0.0, 0.025, 0.08)), 1 / 3),
+    (((0.0, 0.0, 0.13),), 1 / 6),
+)
+
+
+def stack_block_pyramid(world: World, rng) -> Scene:
+    """1.5: the bottom row of 3 cubes, then the middle 2, then the top 1 (three goal steps of
+    1/2, 1/3 and 1/6; any cube of a row on any target of that row), yaw modulo 90 deg."""
+    panels = [((0.05, 0.05, 0.005), (0.0, y, 0.0)) for y in (-0.05, 0.0, 0.05)]
+    base = _free_pose(world, rng, (0.05, 0.15, 0.005))
+    world.compound(*zip(*panels), base, mass=0.0)
+    cube = (0.04, 0.04, 0.04)
+    blocks = [world.box(cube, _free_pose(world, rng, cube), 0.01, 1.0) for _ in range(6)]
+    p, steps, targets, groups, target_groups = world.p, [], [], [], []
+    first = 0
+    for row, (offsets, worth) in enumerate(PYRAMID_ROWS):
+        row_targets = [p.multiplyTransforms(*base, o, (0, 0, 0, 1)) for o in offsets]
+        objs = [(b, math.pi / 2) for b in blocks[first : first + len(offsets)]]
+        n = len(offsets)
+        steps.append(GoalStep(objs, np.ones((n, n)), row_targets, False, True, "pose", [], worth))
+        targets += row_targets
+        groups, target_groups = groups + [row] * n, target_groups + [row] * n
+        first += n
+    return Scene(Progress(steps), blocks, targets, [], [], tuple(groups), tuple(target_groups))
+
+
 TASKS: dict[str, Task] = {
     "block-insertion": Task(block_insertion, max_steps=3),
     "align-box-corner": Task(align_box_corner, max_steps=3),
+    "stack-block-pyramid": Task(stack_block_pyramid, max_steps=12),
 }
