@@ -20,7 +20,7 @@ from camrl_jax.envs.ravens.goals import (
     object_points,
 )
 from camrl_jax.envs.ravens.obs import OBS_DIM
-from camrl_jax.envs.ravens.tasks import TASKS
+from camrl_jax.envs.ravens.tasks import TASKS, kd_split
 from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
 
 
@@ -112,22 +112,27 @@ def test_the_suction_moves_a_box_and_turns_it(world):
     assert world.pose(wall)[0] == pytest.approx((0.6, -0.2, 0.025))
 
 
-MAX_STEPS = {"block-insertion": 3, "align-box-corner": 3, "stack-block-pyramid": 12}
+MAX_STEPS = {
+    "block-insertion": 3, "align-box-corner": 3, "stack-block-pyramid": 12, "packing-boxes": 20
+}  # fmt: skip
+# each goal move's reward in the pose tasks (the zone tasks': its boxes' share of the points)
 OBJECT_REWARDS = {"block-insertion": [1.0], "align-box-corner": [1.0],
                   "stack-block-pyramid": [1 / 6] * 6}  # fmt: skip
 
 
 def goal_moves(world, scene):
-    """`(pick xy, place xy, theta)` per object of the scene's goal steps, in order: picked at
-    its origin and placed on the step's nearest free target with the yaw difference (Ravens'
-    oracle with the pick at the object's origin)."""
+    """`(body, target, theta)` per object of the scene's goal steps, in order: the nearest free
+    target it may take (`matches`), and the yaw difference (Ravens' oracle, picking at the
+    object's origin)."""
     moves = []
     for step in list(scene.progress.goals):
-        free = list(step.targs)
-        for body, _ in step.objs:
+        free = set(range(len(step.targs)))
+        for i, (body, _) in enumerate(step.objs):
             position, orientation = world.pose(body)
-            target = min(free, key=lambda t: math.dist(t[0][:2], position[:2]))
-            free.remove(target)
+            allowed = [j for j in free if step.matches[i, j]]
+            j = min(allowed, key=lambda j: math.dist(step.targs[j][0][:2], position[:2]))
+            free.remove(j)
+            target = step.targs[j]
             theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation)
             moves.append((body, target, theta))
     return moves
@@ -151,7 +156,9 @@ def test_each_task_is_solved_by_moving_its_objects_onto_their_targets(world, nam
             assert 0.25 < position[0] < 0.75 and -0.5 < position[1] < 0.5
             assert world.pick_place(position[:2], target[0][:2], theta)
             rewards.append(scene.progress.reward(world))
-        np.testing.assert_allclose(rewards, OBJECT_REWARDS[name], atol=1e-6)
+        if name in OBJECT_REWARDS:
+            np.testing.assert_allclose(rewards, OBJECT_REWARDS[name], atol=1e-6)
+        assert min(rewards) > 0 and sum(rewards) == pytest.approx(1.0)
         assert scene.progress.done() and scene.progress.rewards == pytest.approx(1.0)
         final = [world.pose(b) for b in scene.objects]
         if seed in finals:
@@ -196,8 +203,26 @@ def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
             position = env.world.pose(body)[0]
             action = primitive_to_action(position[:2], target[0][:2], theta)
             _, reward, terminated, _, info = env.step(action)
-            assert reward == pytest.approx(OBJECT_REWARDS[name][k], abs=1e-6)
+            assert reward > 0
+            if name in OBJECT_REWARDS:
+                assert reward == pytest.approx(OBJECT_REWARDS[name][k], abs=1e-6)
             assert terminated == (k == len(moves) - 1) == info["success"]
         assert info["score"] == pytest.approx(1.0)
     finally:
         env.close()
+
+
+def test_packing_boxes_k_d_split_has_ravens_box_counts_and_sizes():
+    """RAVENS.md 1.8, simulated over 5000 draws: 1-17 boxes, mean 5.1, median 4, never more
+    than 20; 5 cm tall, sides 0.03-0.10 m with 1 cm gaps. Here 2000 draws of our split."""
+    rng = np.random.default_rng(0)
+    counts, sides = [], []
+    for _ in range(2000):
+        sx, sy = rng.uniform(0.05, 0.30, 2)
+        leaves = kd_split(rng, np.array([0.01, 0.01, 0.0]), np.array([sx - 0.01, sy - 0.01, 0.05]))
+        counts.append(len(leaves))
+        sides += [hi - lo for lo, hi in leaves]
+    sides = np.array(sides)
+    assert 4.8 < np.mean(counts) < 5.4 and np.median(counts) == 4 and max(counts) <= 20
+    assert np.all(sides[:, 2] == 0.05) and sides[:, :2].min() >= 0.03 - 1e-9
+    assert sides[:, :2].max() <= 0.10 + 1e-9

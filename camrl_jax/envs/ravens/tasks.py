@@ -1,6 +1,6 @@
 """Ravens' tasks, each a `reset(world, rng) -> Scene` with the numbers of `RAVENS.md` section 1
 (objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1),
-align-box-corner (1.4) and stack-block-pyramid (1.5).
+align-box-corner (1.4), stack-block-pyramid (1.5) and packing-boxes (1.8).
 """
 
 from __future__ import annotations
@@ -126,8 +126,56 @@ def stack_block_pyramid(world: World, rng) -> Scene:
     return Scene(Progress(steps), blocks, targets, [], [], tuple(groups), tuple(target_groups))
 
 
+# packing-boxes: the boxes of a k-d split of a container's inside, to be packed back into it
+MIN_SIDE, GAP = 0.05, 0.01  # a side is split only while longer than 2 MIN_SIDE; GAP between
+
+
+def kd_split(rng, lo, hi) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Ravens' `KDTree`: split the box `lo..hi` along a random axis longer than `2 MIN_SIDE`
+    (uniformly among them), at a cut at least `MIN_SIDE` from either end, leaving `GAP`;
+    recursively, first part first. The leaves `[(lo, hi)]`."""
+    size = hi - lo
+    long = size > 2 * MIN_SIDE
+    if not long.any():
+        return [(lo, hi)]
+    axis = rng.choice(len(size), p=long / long.sum())
+    cut = rng.uniform() * (size[axis] - 2 * MIN_SIDE) + lo[axis] + MIN_SIDE
+    first_hi, second_lo = hi.copy(), lo.copy()
+    first_hi[axis], second_lo[axis] = cut - GAP / 2, cut + GAP / 2
+    return kd_split(rng, lo, first_hi) + kd_split(rng, second_lo, hi)
+
+
+def packing_boxes(world: World, rng) -> Scene:
+    """1.8: a fixed container (x, y ~ U[0.05, 0.30], 5 cm deep, 2 mm walls); its inside split
+    into boxes (5 cm tall, sides 0.03-0.10) that are moved to free poses; one zone step: the
+    fraction of the boxes' points inside the container's footprint. The packed poses are the
+    goal's targets (the oracle's), not observed."""
+    sx, sy, sz = (*rng.uniform(0.05, 0.30, 2), 0.05)
+    container = _free_pose(world, rng, (sx, sy, sz))
+    walls = [
+        ((sx, sy, 0.002), (0.0, 0.0, -sz / 2 + 0.001)),
+        ((sx, 0.002, sz), (0.0, (sy - 0.002) / 2, 0.0)),
+        ((sx, 0.002, sz), (0.0, -(sy - 0.002) / 2, 0.0)),
+        ((0.002, sy, sz), ((sx - 0.002) / 2, 0.0, 0.0)),
+        ((0.002, sy, sz), (-(sx - 0.002) / 2, 0.0, 0.0)),
+    ]
+    world.compound(*zip(*walls), container, mass=0.0, friction=0.3, bounds=(sx, sy, sz))
+    leaves = kd_split(rng, np.array([0.01, 0.01, 0.0]), np.array([sx - 0.01, sy - 0.01, sz]))
+    boxes, packed, p = [], [], world.p
+    for lo, hi in leaves:
+        size = hi - lo
+        inside = (*(lo[:2] + size[:2] / 2 - np.array([sx, sy]) / 2), lo[2] + size[2] / 2 - sz / 2)
+        packed.append(p.multiplyTransforms(*container, inside, (0, 0, 0, 1)))
+        boxes.append(world.box(size, _free_pose(world, rng, size), 0.1, 1.0))
+    zone = (container, (sx, sy))
+    n = len(boxes)
+    goal = GoalStep([(b, 0.0) for b in boxes], np.eye(n), packed, False, True, "zone", [zone], 1.0)
+    return Scene(Progress([goal]), boxes, [], [zone], [])
+
+
 TASKS: dict[str, Task] = {
     "block-insertion": Task(block_insertion, max_steps=3),
     "align-box-corner": Task(align_box_corner, max_steps=3),
     "stack-block-pyramid": Task(stack_block_pyramid, max_steps=12),
+    "packing-boxes": Task(packing_boxes, max_steps=20),
 }
