@@ -20,7 +20,7 @@ from camrl_jax.envs.ravens.goals import (
     object_points,
 )
 from camrl_jax.envs.ravens.obs import OBS_DIM
-from camrl_jax.envs.ravens.tasks import TASKS, kd_split
+from camrl_jax.envs.ravens.tasks import TASKS, bowl, draw_scene, kd_split
 from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
 
 
@@ -113,9 +113,10 @@ def test_the_suction_moves_a_box_and_turns_it(world):
 
 
 MAX_STEPS = {
-    "block-insertion": 3, "align-box-corner": 3, "stack-block-pyramid": 12, "packing-boxes": 20
+    "block-insertion": 3, "place-red-in-green": 10, "align-box-corner": 3,
+    "stack-block-pyramid": 12, "packing-boxes": 20,
 }  # fmt: skip
-# each goal move's reward in the pose tasks (the zone tasks': its boxes' share of the points)
+# each goal move's reward where it is fixed (red-in-green: 1/n_blocks; zones: a box's points)
 OBJECT_REWARDS = {"block-insertion": [1.0], "align-box-corner": [1.0],
                   "stack-block-pyramid": [1 / 6] * 6}  # fmt: skip
 
@@ -147,9 +148,7 @@ def test_each_task_is_solved_by_moving_its_objects_onto_their_targets(world, nam
     assert task.max_steps == MAX_STEPS[name]
     finals = {}
     for seed in (0, 1, 2, 3, 4, 0):
-        world.reset()
-        scene = task.reset(world, np.random.default_rng(seed))
-        world.settle()
+        scene = draw_scene(world, task, np.random.default_rng(seed))
         rewards = []
         for body, target, theta in goal_moves(world, scene):
             position = world.pose(body)[0]
@@ -226,3 +225,16 @@ def test_packing_boxes_k_d_split_has_ravens_box_counts_and_sizes():
     assert 4.8 < np.mean(counts) < 5.4 and np.median(counts) == 4 and max(counts) <= 20
     assert np.all(sides[:, 2] == 0.05) and sides[:, :2].min() >= 0.03 - 1e-9
     assert sides[:, :2].max() <= 0.10 + 1e-9
+
+
+def test_a_cube_placed_in_a_bowl_rests_on_its_floor(world):
+    """RAVENS.md 5.5: a 4 cm cube put into a fixed bowl stays in it, on the floor."""
+    bowl_pose = at(0.5, 0.1, 0.3, z=0.0)
+    bowl(world, bowl_pose, mass=0.0)
+    cube = world.box((0.04,) * 3, at(0.4, -0.2))
+    world.settle()
+    assert world.pick_place((0.4, -0.2), (0.5, 0.1), 0.0)
+    world.step(240)
+    position = world.pose(cube)[0]
+    assert math.dist(position[:2], (0.5, 0.1)) < 0.005
+    assert position[2] == pytest.approx(0.024, abs=2e-3)

@@ -17,11 +17,10 @@ import gymnasium as gym
 import numpy as np
 
 from camrl_jax.envs.ravens.obs import OBS_DIM, observe
-from camrl_jax.envs.ravens.tasks import TASKS, SceneError
+from camrl_jax.envs.ravens.tasks import TASKS, draw_scene
 from camrl_jax.envs.ravens.world import BOUNDS, World
 
 ACT_DIM = 5
-SCENE_TRIES = 20  # draws of a scene before a reset gives up
 
 
 def action_to_primitive(action) -> tuple[tuple[float, float], tuple[float, float], float]:
@@ -56,16 +55,7 @@ class RavensEnv(gym.Env):
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
-        for _ in range(SCENE_TRIES):
-            self.world.reset()
-            try:
-                self.scene = self.task.reset(self.world, self.np_random)
-                break
-            except SceneError:
-                continue
-        else:
-            raise RuntimeError(f"{self.task_name}: no scene fitted in {SCENE_TRIES} draws")
-        self.world.settle()
+        self.scene = draw_scene(self.world, self.task, self.np_random)
         self.t, self.steps_total = 0, len(self.scene.progress.goals)
         return self._observe(), {"success": False, "score": 0.0}
 

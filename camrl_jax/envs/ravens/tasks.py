@@ -1,6 +1,7 @@
 """Ravens' tasks, each a `reset(world, rng) -> Scene` with the numbers of `RAVENS.md` section 1
 (objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1),
-align-box-corner (1.4), stack-block-pyramid (1.5) and packing-boxes (1.8).
+place-red-in-green (1.2), align-box-corner (1.4), stack-block-pyramid (1.5) and packing-boxes
+(1.8).
 """
 
 from __future__ import annotations
@@ -44,6 +45,23 @@ class Task(NamedTuple):
 
     reset: Callable[[World, np.random.Generator], Scene]
     max_steps: int
+
+
+SCENE_TRIES = 20  # draws of a scene before a reset gives up
+
+
+def draw_scene(world: World, task: Task, rng) -> Scene:
+    """`task`'s scene in an emptied `world`, drawn again (up to `SCENE_TRIES` times) when a
+    body finds no free pose; then at rest."""
+    for _ in range(SCENE_TRIES):
+        world.reset()
+        try:
+            scene = task.reset(world, rng)
+        except SceneError:
+            continue
+        world.settle()
+        return scene
+    raise RuntimeError(f"no scene fitted the workspace in {SCENE_TRIES} draws")
 
 
 def _free_pose(world: World, rng, size):
@@ -126,6 +144,64 @@ def stack_block_pyramid(world: World, rng) -> Scene:
     return Scene(Progress(steps), blocks, targets, [], [], tuple(groups), tuple(target_groups))
 
 
+# place-red-in-green: red cubes into fixed green bowls, among 10 movable distractors
+BOWL = (0.12, 0.12, 0.0)  # the footprint Ravens spawns a bowl with
+BOWL_SIZE = (0.115, 0.118, 0.035)  # the bowl's bounds (Ravens' cup.obj scaled)
+BOWL_WALLS = 12  # slanted wall boxes in a ring around a round floor
+
+
+def bowl(world: World, pose, mass: float) -> int:
+    """A bowl 0.115 m across at the top, 0.08 m at the floor, 3.5 cm tall, as one rigid body:
+    a round floor and `BOWL_WALLS` wall boxes tilted outwards. Its origin is its centre at the
+    table (Ravens' is 2.7 cm off the centre; with the task's 5 cm tolerance, a deviation)."""
+    p = world.p
+    bottom, top, height, thick = 0.040, 0.0575, BOWL_SIZE[2], 0.004
+    tilt = math.atan2(top - bottom, height)
+    radius = (bottom + top) / 2 + thick / 2
+    side = 2 * math.pi * radius / BOWL_WALLS * 1.15
+    types, extents, radii, lengths = [p.GEOM_CYLINDER], [[0, 0, 0]], [bottom], [thick]
+    frames, turns = [(0, 0, thick / 2)], [(0, 0, 0, 1)]  # the floor
+    for k in range(BOWL_WALLS):
+        phi = 2 * math.pi * k / BOWL_WALLS
+        types.append(p.GEOM_BOX)
+        extents.append([thick / 2, side / 2, height / math.cos(tilt) / 2])
+        radii.append(0.0), lengths.append(0.0)
+        frames.append((radius * math.cos(phi), radius * math.sin(phi), height / 2))
+        turns.append(p.getQuaternionFromEuler((0.0, tilt, phi)))
+    shape = world._call(
+        "createCollisionShapeArray",
+        shapeTypes=types,
+        halfExtents=extents,
+        radii=radii,
+        lengths=lengths,
+        collisionFramePositions=frames,
+        collisionFrameOrientations=turns,
+    )
+    return world.add(shape, pose, mass, 1.0, BOWL_SIZE)
+
+
+def place_red_in_green(world: World, rng) -> Scene:
+    """1.2: 1-3 fixed green bowls, 1..n_bowls red 4 cm cubes (0.01 kg), each to be within 5 cm
+    of any bowl (yaw ignored, 1/n_blocks each), then 10 movable distractors, each a cube (p =
+    0.5) or a bowl."""
+    n_bowls = int(rng.integers(1, 4))
+    n_blocks = int(rng.integers(1, n_bowls + 1))
+    bowls = [_free_pose(world, rng, BOWL) for _ in range(n_bowls)]
+    for pose in bowls:
+        bowl(world, pose, mass=0.0)
+    cube = (0.04, 0.04, 0.04)
+    blocks = [world.box(cube, _free_pose(world, rng, cube), 0.01, 1.0) for _ in range(n_blocks)]
+    distractors = []
+    for _ in range(10):
+        if rng.uniform() > 0.5:
+            distractors.append(world.box(cube, _free_pose(world, rng, cube), 0.01, 1.0))
+        else:
+            distractors.append(bowl(world, _free_pose(world, rng, BOWL), mass=0.1))
+    objs = [(b, 0.0) for b in blocks]
+    goal = GoalStep(objs, np.ones((n_blocks, n_bowls)), bowls, False, True, "pose", [], 1.0, 0.05)
+    return Scene(Progress([goal]), blocks, bowls, [], distractors)
+
+
 # packing-boxes: the boxes of a k-d split of a container's inside, to be packed back into it
 MIN_SIDE, GAP = 0.05, 0.01  # a side is split only while longer than 2 MIN_SIDE; GAP between
 
@@ -175,6 +251,7 @@ def packing_boxes(world: World, rng) -> Scene:
 
 TASKS: dict[str, Task] = {
     "block-insertion": Task(block_insertion, max_steps=3),
+    "place-red-in-green": Task(place_red_in_green, max_steps=10),
     "align-box-corner": Task(align_box_corner, max_steps=3),
     "stack-block-pyramid": Task(stack_block_pyramid, max_steps=12),
     "packing-boxes": Task(packing_boxes, max_steps=20),

@@ -116,15 +116,19 @@ class World:
             halfExtents=halves,
             collisionFramePositions=[list(map(float, o)) for o in offsets],
         )
+        if bounds is None:
+            lo = np.min([np.asarray(o) - np.asarray(s) / 2 for o, s in zip(offsets, sizes)], 0)
+            hi = np.max([np.asarray(o) + np.asarray(s) / 2 for o, s in zip(offsets, sizes)], 0)
+            bounds = hi - lo
+        return self.add(shape, pose, mass, friction, bounds)
+
+    def add(self, shape: int, pose, mass: float, friction: float, bounds) -> int:
+        """A body of collision shape `shape` at `pose`, known by the size `bounds`."""
         position, orientation = list(pose[0]), list(pose[1])
         body = self._call(
             "createMultiBody", mass, shape, basePosition=position, baseOrientation=orientation
         )
         self._call("changeDynamics", body, -1, lateralFriction=friction)
-        if bounds is None:
-            lo = np.min([np.asarray(o) - np.asarray(s) / 2 for o, s in zip(offsets, sizes)], 0)
-            hi = np.max([np.asarray(o) + np.asarray(s) / 2 for o, s in zip(offsets, sizes)], 0)
-            bounds = hi - lo
         self.bodies[body] = Body(body, np.asarray(bounds, float), mass > 0)
         return body
 
