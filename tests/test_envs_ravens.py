@@ -19,8 +19,9 @@ from camrl_jax.envs.ravens.goals import (
     is_match,
     object_points,
 )
-from camrl_jax.envs.ravens.obs import OBS_DIM
-from camrl_jax.envs.ravens.tasks import TASKS, bowl, draw_scene, kd_split
+from camrl_jax.envs.ravens.obs import FEATURES, OBS_DIM, ROWS
+from camrl_jax.envs.ravens.oracle import oracle_action
+from camrl_jax.envs.ravens.tasks import TASKS, bowl, kd_split
 from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
 
 
@@ -113,56 +114,55 @@ def test_the_suction_moves_a_box_and_turns_it(world):
 
 
 MAX_STEPS = {
-    "block-insertion": 3, "place-red-in-green": 10, "align-box-corner": 3,
+    "block-insertion": 3, "place-red-in-green": 10, "towers-of-hanoi": 14, "align-box-corner": 3,
     "stack-block-pyramid": 12, "packing-boxes": 20,
 }  # fmt: skip
-# each goal move's reward where it is fixed (red-in-green: 1/n_blocks; zones: a box's points)
-OBJECT_REWARDS = {"block-insertion": [1.0], "align-box-corner": [1.0],
-                  "stack-block-pyramid": [1 / 6] * 6}  # fmt: skip
+# each oracle move's reward where it is fixed (red-in-green: 1/n_blocks; zones: a box's points)
+OBJECT_REWARDS = {"block-insertion": [1.0], "towers-of-hanoi": [1 / 7] * 7,
+                  "align-box-corner": [1.0], "stack-block-pyramid": [1 / 6] * 6}  # fmt: skip
 
 
-def goal_moves(world, scene):
-    """`(body, target, theta)` per object of the scene's goal steps, in order: the nearest free
-    target it may take (`matches`), and the yaw difference (Ravens' oracle, picking at the
-    object's origin)."""
-    moves = []
-    for step in list(scene.progress.goals):
-        free = set(range(len(step.targs)))
-        for i, (body, _) in enumerate(step.objs):
-            position, orientation = world.pose(body)
-            allowed = [j for j in free if step.matches[i, j]]
-            j = min(allowed, key=lambda j: math.dist(step.targs[j][0][:2], position[:2]))
-            free.remove(j)
-            target = step.targs[j]
-            theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation)
-            moves.append((body, target, theta))
-    return moves
+def oracle_episode(env, seed: int):
+    """One episode of Ravens' oracle on test seed `seed`: the rewards, the last info and the
+    observations."""
+    obs, info = env.reset(seed=seed)
+    rewards, seen, rng = [], [obs], np.random.default_rng(seed)
+    for _ in range(env.task.max_steps):
+        action = oracle_action(env.world, env.scene, rng)
+        if action is None:
+            break
+        obs, reward, terminated, truncated, info = env.step(action)
+        rewards.append(reward)
+        seen.append(obs)
+        if terminated or truncated:
+            break
+    return rewards, info, np.stack(seen)
 
 
 @pytest.mark.parametrize("name", list(TASKS))
-def test_each_task_is_solved_by_moving_its_objects_onto_their_targets(world, name):
-    """Over 5 seeds: every object inside the workspace; moving the goal steps' objects onto
-    their targets one pick-and-place each earns each object's share (1/n of its step), and the
-    whole reward at the end; the same seed and moves give the same poses."""
-    task = TASKS[name]
-    assert task.max_steps == MAX_STEPS[name]
-    finals = {}
-    for seed in (0, 1, 2, 3, 4, 0):
-        scene = draw_scene(world, task, np.random.default_rng(seed))
-        rewards = []
-        for body, target, theta in goal_moves(world, scene):
-            position = world.pose(body)[0]
-            assert 0.25 < position[0] < 0.75 and -0.5 < position[1] < 0.5
-            assert world.pick_place(position[:2], target[0][:2], theta)
-            rewards.append(scene.progress.reward(world))
-        if name in OBJECT_REWARDS:
-            np.testing.assert_allclose(rewards, OBJECT_REWARDS[name], atol=1e-6)
-        assert min(rewards) > 0 and sum(rewards) == pytest.approx(1.0)
-        assert scene.progress.done() and scene.progress.rewards == pytest.approx(1.0)
-        final = [world.pose(b) for b in scene.objects]
-        if seed in finals:
-            assert final == finals[seed]  # deterministic
-        finals[seed] = final
+def test_the_oracle_completes_every_task_in_its_number_of_moves(name):
+    """RAVENS.md 5, checks 1-3 on 4 test seeds: the oracle completes the episode (total reward
+    1, success), in Ravens' number of moves (1, n_blocks, 7, 1, 6, n_boxes), each move earning
+    its share; every object inside the workspace at the start; the same seed gives the same
+    observations."""
+    env = RavensEnv(name)
+    try:
+        assert env.task.max_steps == MAX_STEPS[name]
+        for seed in (1, 3, 5, 7):
+            rewards, info, seen = oracle_episode(env, seed)
+            assert info["success"] and info["score"] == pytest.approx(1.0)
+            assert min(rewards) > 0 and sum(rewards) == pytest.approx(1.0)
+            goal_objects = len(env.scene.objects)
+            expected = {"towers-of-hanoi": 7}.get(name, goal_objects)
+            assert len(rewards) == expected
+            if name in OBJECT_REWARDS:
+                np.testing.assert_allclose(rewards, OBJECT_REWARDS[name], atol=1e-6)
+            first = seen[0][: ROWS * FEATURES].reshape(ROWS, FEATURES)
+            objects = first[first[:, 1] == 1]
+            assert len(objects) == goal_objects and np.all(np.abs(objects[:, 5:7]) < 1)
+        np.testing.assert_array_equal(oracle_episode(env, 7)[2], seen)  # deterministic
+    finally:
+        env.close()
 
 
 def test_actions_map_onto_the_workspace_and_back():
@@ -176,10 +176,9 @@ def test_actions_map_onto_the_workspace_and_back():
 
 @pytest.mark.parametrize("name", list(TASKS))
 def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
-    """Wasted picks (empty table) until `max_steps` truncate with reward 0; the goal's moves
-    earn their shares and the last terminates with success; the observation is `OBS_DIM`
-    finite numbers whose first row is a goal object; the same seed and actions give the same
-    observations."""
+    """Wasted picks (empty table) until `max_steps` truncate with reward 0; the observation is
+    `OBS_DIM` finite numbers whose first row is a goal object; the same seed and actions give
+    the same observations."""
     env = RavensEnv(name)
     try:
         runs = []
@@ -196,17 +195,6 @@ def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
                 assert truncated == (t == env.task.max_steps - 1)
             runs.append(np.stack(seen))
         np.testing.assert_array_equal(runs[0], runs[1])
-        env.reset(seed=4)
-        moves = goal_moves(env.world, env.scene)
-        for k, (body, target, theta) in enumerate(moves):
-            position = env.world.pose(body)[0]
-            action = primitive_to_action(position[:2], target[0][:2], theta)
-            _, reward, terminated, _, info = env.step(action)
-            assert reward > 0
-            if name in OBJECT_REWARDS:
-                assert reward == pytest.approx(OBJECT_REWARDS[name][k], abs=1e-6)
-            assert terminated == (k == len(moves) - 1) == info["success"]
-        assert info["score"] == pytest.approx(1.0)
     finally:
         env.close()
 

@@ -1,7 +1,7 @@
 """Ravens' tasks, each a `reset(world, rng) -> Scene` with the numbers of `RAVENS.md` section 1
 (objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1),
-place-red-in-green (1.2), align-box-corner (1.4), stack-block-pyramid (1.5) and packing-boxes
-(1.8).
+place-red-in-green (1.2), towers-of-hanoi (1.3), align-box-corner (1.4), stack-block-pyramid
+(1.5) and packing-boxes (1.8).
 """
 
 from __future__ import annotations
@@ -94,6 +94,66 @@ def block_insertion(world: World, rng) -> Scene:
     world.compound(sizes, offsets, target, mass=0.0, bounds=size)
     goal = GoalStep([(block, NO_SYMMETRY)], np.ones((1, 1)), [target], False, True, "pose", [], 1.0)
     return Scene(Progress([goal]), [block], [target], [], [])
+
+
+# towers-of-hanoi: three ring disks moved from rod 0 to rod 2 by the canonical 7 moves
+HANOI_RODS = ((0.0, -0.12, 0.03), (0.0, 0.0, 0.03), (0.0, 0.12, 0.03))  # in the stand's frame
+DISK_RADII = (0.030, 0.035, 0.040)  # outer radius of disks 0, 1, 2 (inner 0.015, 1 cm thick)
+DISK_INNER, DISK_SECTORS = 0.015, 8
+
+
+def disk(world: World, outer: float, pose) -> int:
+    """A ring disk (inner radius 0.015, 1 cm thick, 0.1 kg) as `DISK_SECTORS` chord boxes around
+    the hole, the 45 deg sectors of Ravens' mesh (its hole stays open to a 5 mm rod)."""
+    p, half = world.p, math.pi / DISK_SECTORS
+    width = outer - DISK_INNER
+    chord = 2 * outer * math.tan(half)  # covers the sector out to the outer radius
+    frames, turns = [], []
+    for k in range(DISK_SECTORS):
+        phi = 2 * half * k
+        radius = DISK_INNER + width / 2
+        frames.append((radius * math.cos(phi), radius * math.sin(phi), 0.0))
+        turns.append(p.getQuaternionFromEuler((0.0, 0.0, phi)))
+    shape = world._call(
+        "createCollisionShapeArray",
+        shapeTypes=[p.GEOM_BOX] * DISK_SECTORS,
+        halfExtents=[[width / 2, chord / 2, 0.005]] * DISK_SECTORS,
+        collisionFramePositions=frames,
+        collisionFrameOrientations=turns,
+    )
+    return world.add(shape, pose, 0.1, 1.0, (2 * outer, 2 * outer, 0.01))
+
+
+def hanoi_moves(n: int, start: int, goal: int, via: int) -> list[tuple[int, int, int]]:
+    """Ravens' `solve_hanoi`: `(disk, from rod, to rod)` of the canonical solution moving
+    disks `0..n` (0 the smallest) from `start` to `goal`."""
+    if n == 0:
+        return [(0, start, goal)]
+    before, after = hanoi_moves(n - 1, start, via, goal), hanoi_moves(n - 1, via, goal, start)
+    return [*before, (n, start, goal), *after]
+
+
+def towers_of_hanoi(world: World, rng) -> Scene:
+    """1.3: a fixed stand (3 panels and 3 rods of radius 5 mm), 3 disks stacked on rod 0; 7
+    goal steps, each a disk within 1 cm of its rod (yaw ignored), 1/7 each."""
+    p = world.p
+    stand = _free_pose(world, rng, (0.12, 0.36, 0.01))
+    panels = [((0.12, 0.12, 0.01), (0.0, y, 0.0)) for _, y, _ in HANOI_RODS]
+    world.compound(*zip(*panels), stand, mass=0.0)
+    rod = world._call("createCollisionShape", p.GEOM_CYLINDER, radius=0.005, height=0.05)
+    rods = [p.multiplyTransforms(*stand, position, (0, 0, 0, 1)) for position in HANOI_RODS]
+    for pose in rods:
+        world.add(rod, pose, 0.0, 0.5, (0.01, 0.01, 0.05))
+    disks = [None] * len(DISK_RADII)
+    for k in reversed(range(len(DISK_RADII))):  # the largest first, at the bottom
+        offset = (0.0, HANOI_RODS[0][1], HANOI_RODS[0][2] + 0.015 * (1 - k))
+        disks[k] = disk(world, DISK_RADII[k], p.multiplyTransforms(*stand, offset, stand[1]))
+    targets = [(pose[0], (0.0, 0.0, 0.0, 1.0)) for pose in rods]
+    steps = [
+        GoalStep([(disks[d], 0.0)], np.ones((1, 1)), [targets[to]], False, True, "pose", [], 1 / 7)
+        for d, _, to in hanoi_moves(len(disks) - 1, 0, 2, 1)
+    ]
+    return Scene(Progress(steps), disks, targets, [], [], (0, 0, 0), (0, 0, 0))
 
 
 def align_box_corner(world: World, rng) -> Scene:
@@ -252,6 +312,7 @@ def packing_boxes(world: World, rng) -> Scene:
 TASKS: dict[str, Task] = {
     "block-insertion": Task(block_insertion, max_steps=3),
     "place-red-in-green": Task(place_red_in_green, max_steps=10),
+    "towers-of-hanoi": Task(towers_of_hanoi, max_steps=14),
     "align-box-corner": Task(align_box_corner, max_steps=3),
     "stack-block-pyramid": Task(stack_block_pyramid, max_steps=12),
     "packing-boxes": Task(packing_boxes, max_steps=20),

@@ -180,6 +180,17 @@ class World:
             return None
         return hit[0], np.asarray(hit[3])
 
+    def surface_point(self, body: int, rng: np.random.Generator, tries: int = 200):
+        """A point of `body`'s top surface seen from above, uniform over it (rejection sampling
+        of rays inside its bounding box: the oracle's pick), or None."""
+        lo, hi = (np.asarray(v) for v in self._call("getAABB", body))
+        for _ in range(tries):
+            x, y = rng.uniform(lo[:2], hi[:2])
+            under = self.body_under(x, y)
+            if under is not None and under[0] == body:
+                return under[1]
+        return None
+
     def pick_place(self, pick_xy, place_xy, theta: float) -> bool:
         """One pick-and-place primitive (module docstring); whether something was picked."""
         under = self.body_under(*pick_xy)
