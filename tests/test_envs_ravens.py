@@ -115,11 +115,12 @@ def test_the_suction_moves_a_box_and_turns_it(world):
 
 MAX_STEPS = {
     "block-insertion": 3, "place-red-in-green": 10, "towers-of-hanoi": 14, "align-box-corner": 3,
-    "stack-block-pyramid": 12, "packing-boxes": 20,
+    "stack-block-pyramid": 12, "assembling-kits": 10, "packing-boxes": 20,
 }  # fmt: skip
 # each oracle move's reward where it is fixed (red-in-green: 1/n_blocks; zones: a box's points)
 OBJECT_REWARDS = {"block-insertion": [1.0], "towers-of-hanoi": [1 / 7] * 7,
-                  "align-box-corner": [1.0], "stack-block-pyramid": [1 / 6] * 6}  # fmt: skip
+                  "align-box-corner": [1.0], "stack-block-pyramid": [1 / 6] * 6,
+                  "assembling-kits": [1 / 5] * 5}  # fmt: skip
 
 
 def oracle_episode(env, seed: int):
@@ -226,3 +227,20 @@ def test_a_cube_placed_in_a_bowl_rests_on_its_floor(world):
     position = world.pose(cube)[0]
     assert math.dist(position[:2], (0.5, 0.1)) < 0.005
     assert position[2] == pytest.approx(0.024, abs=2e-3)
+
+
+def test_assembling_kits_draws_the_test_shapes_in_evaluation_episodes():
+    """Ravens' `mode='test'`: evaluation episodes (`reset(options={'test': True})`) draw the
+    unseen shapes 14-19, training episodes 0-13; the prisms stand 2 cm tall."""
+    env = RavensEnv("assembling-kits")
+    try:
+        for test, pool in ((False, range(14)), (True, range(14, 20))):
+            for seed in range(3):
+                env.reset(seed=seed, options={"test": test})
+                assert set(env.scene.groups) <= set(pool)
+        for body in env.scene.objects:  # a 2 cm prism: a ray at its origin meets its top
+            position = env.world.pose(body)[0]
+            hit, point = env.world.body_under(*position[:2])
+            assert hit == body and point[2] == pytest.approx(0.02, abs=0.002)
+    finally:
+        env.close()

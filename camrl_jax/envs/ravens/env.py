@@ -54,8 +54,10 @@ class RavensEnv(gym.Env):
         self.scene, self.t, self.steps_total = None, 0, 0
 
     def reset(self, *, seed=None, options=None):
+        """`options={'test': True}`: an evaluation episode (assembling-kits' unseen shapes)."""
         super().reset(seed=seed)
-        self.scene = draw_scene(self.world, self.task, self.np_random)
+        test = bool((options or {}).get("test", False))
+        self.scene = draw_scene(self.world, self.task, self.np_random, test)
         self.t, self.steps_total = 0, len(self.scene.progress.goals)
         return self._observe(), {"success": False, "score": 0.0}
 

@@ -50,7 +50,7 @@ def oracle_action(world: World, scene, rng: np.random.Generator) -> np.ndarray |
             continue
         target, (position, orientation) = step.targs[j], poses[i]
         theta = quaternion_yaw(target[1]) - quaternion_yaw(orientation) if step.rotations else 0.0
-        if symmetry > 0:
+        if symmetry > 0:  # (0: the pose metric ignores yaw, a zone still needs the turn)
             theta = math.remainder(theta, symmetry)
         offset = np.subtract(position[:2], pick[:2])  # object - pick, in the world
         c, s = math.cos(theta), math.sin(theta)

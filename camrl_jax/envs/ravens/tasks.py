@@ -1,7 +1,8 @@
 """Ravens' tasks, each a `reset(world, rng) -> Scene` with the numbers of `RAVENS.md` section 1
 (objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1),
 place-red-in-green (1.2), towers-of-hanoi (1.3), align-box-corner (1.4), stack-block-pyramid
-(1.5) and packing-boxes (1.8).
+(1.5), assembling-kits (1.7) and packing-boxes (1.8). A reset takes `test` (evaluation
+episodes): only assembling-kits reads it (Ravens' `mode='test'`, the unseen shapes).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from camrl_jax.envs.ravens import kit_shapes
 from camrl_jax.envs.ravens.goals import NO_SYMMETRY, GoalStep, Progress
 from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
 
@@ -43,20 +45,20 @@ class Scene(NamedTuple):
 class Task(NamedTuple):
     """A task: its `reset` and Ravens' `max_steps`."""
 
-    reset: Callable[[World, np.random.Generator], Scene]
+    reset: Callable[[World, np.random.Generator, bool], Scene]
     max_steps: int
 
 
 SCENE_TRIES = 20  # draws of a scene before a reset gives up
 
 
-def draw_scene(world: World, task: Task, rng) -> Scene:
-    """`task`'s scene in an emptied `world`, drawn again (up to `SCENE_TRIES` times) when a
-    body finds no free pose; then at rest."""
+def draw_scene(world: World, task: Task, rng, test: bool = False) -> Scene:
+    """`task`'s scene in an emptied `world` (`test`: an evaluation episode's), drawn again (up
+    to `SCENE_TRIES` times) when a body finds no free pose; then at rest."""
     for _ in range(SCENE_TRIES):
         world.reset()
         try:
-            scene = task.reset(world, rng)
+            scene = task.reset(world, rng, test)
         except SceneError:
             continue
         world.settle()
@@ -84,7 +86,7 @@ FIXTURE_WALLS = [  # (size, offset): 2 mm walls 4 cm tall outlining the slot, an
 ]
 
 
-def block_insertion(world: World, rng) -> Scene:
+def block_insertion(world: World, rng, test: bool = False) -> Scene:
     """1.1: the L-block (0.1 kg, friction 0.3) onto the fixture's pose, yaw checked in full."""
     size = (0.1, 0.1, 0.04)
     sizes, offsets = zip(*ELL_BOXES)
@@ -133,7 +135,7 @@ def hanoi_moves(n: int, start: int, goal: int, via: int) -> list[tuple[int, int,
     return [*before, (n, start, goal), *after]
 
 
-def towers_of_hanoi(world: World, rng) -> Scene:
+def towers_of_hanoi(world: World, rng, test: bool = False) -> Scene:
     """1.3: a fixed stand (3 panels and 3 rods of radius 5 mm), 3 disks stacked on rod 0; 7
     goal steps, each a disk within 1 cm of its rod (yaw ignored), 1/7 each."""
     p = world.p
@@ -156,7 +158,7 @@ def towers_of_hanoi(world: World, rng) -> Scene:
     return Scene(Progress(steps), disks, targets, [], [], (0, 0, 0), (0, 0, 0))
 
 
-def align_box_corner(world: World, rng) -> Scene:
+def align_box_corner(world: World, rng, test: bool = False) -> Scene:
     """1.4: a box of random size onto one of the 4 poses that put a corner on the marker."""
     size = (*rng.uniform(0.05, 0.15, 2), rng.uniform(0.01, 0.06))
     corner = _free_pose(world, rng, (size[0], size[1], 0.0))
@@ -183,7 +185,7 @@ PYRAMID_ROWS = (  # (targets in the base's frame, what the row is worth)
 )
 
 
-def stack_block_pyramid(world: World, rng) -> Scene:
+def stack_block_pyramid(world: World, rng, test: bool = False) -> Scene:
     """1.5: the bottom row of 3 cubes, then the middle 2, then the top 1 (three goal steps of
     1/2, 1/3 and 1/6; any cube of a row on any target of that row), yaw modulo 90 deg."""
     panels = [((0.05, 0.05, 0.005), (0.0, y, 0.0)) for y in (-0.05, 0.0, 0.05)]
@@ -240,7 +242,7 @@ def bowl(world: World, pose, mass: float) -> int:
     return world.add(shape, pose, mass, 1.0, BOWL_SIZE)
 
 
-def place_red_in_green(world: World, rng) -> Scene:
+def place_red_in_green(world: World, rng, test: bool = False) -> Scene:
     """1.2: 1-3 fixed green bowls, 1..n_bowls red 4 cm cubes (0.01 kg), each to be within 5 cm
     of any bowl (yaw ignored, 1/n_blocks each), then 10 movable distractors, each a cube (p =
     0.5) or a bowl."""
@@ -262,6 +264,41 @@ def place_red_in_green(world: World, rng) -> Scene:
     return Scene(Progress([goal]), blocks, bowls, [], distractors)
 
 
+# assembling-kits: 5 shapes onto the silhouettes of their shape in a fixed kit board
+KIT_SLOTS = ((-0.09, 0.045), (0.0, 0.045), (0.09, 0.045), (-0.045, -0.045), (0.045, -0.045))
+
+
+def kit_shape(world: World, shape: int, pose) -> int:
+    """Kit shape `shape` (`kit_shapes.HULLS`) as a 2 cm tall convex prism of 0.1 kg, friction
+    1.0, its origin on its bottom face."""
+    hull = kit_shapes.HULLS[shape]
+    vertices = [(x, y, z) for z in (0.0, 0.02) for x, y in hull]
+    collision = world._call("createCollisionShape", world.p.GEOM_MESH, vertices=vertices)
+    extent = np.ptp(np.asarray(hull), axis=0)
+    return world.add(collision, pose, 0.1, 1.0, (*extent, 0.02))
+
+
+def assembling_kits(world: World, rng, test: bool = False) -> Scene:
+    """1.7: a fixed kit board 0.28 x 0.20 with 5 silhouettes (random yaws) of 5 shapes drawn
+    with replacement (train shapes 0-13; `test`: 14-19); each shape onto a silhouette of its
+    own shape, yaw within 15 deg modulo the shape's symmetry, 1/5 each."""
+    p = world.p
+    kit = _free_pose(world, rng, (0.28, 0.2, 0.005))
+    world.box((0.28, 0.2, 0.005), kit, mass=0.0)
+    pool = kit_shapes.TEST_SHAPES if test else kit_shapes.TRAIN_SHAPES
+    shapes = [int(x) for x in rng.choice(pool, 5)]
+    targets = []
+    for x, y in KIT_SLOTS:
+        turn = yaw_quaternion(rng.uniform(0, 2 * math.pi))
+        targets.append(p.multiplyTransforms(*kit, (x, y, 0.0014), turn))
+        world.marker((0.06, 0.06, 0.002), targets[-1])  # the silhouette: a pose, no collision
+    objects = [kit_shape(world, k, _free_pose(world, rng, (0.08, 0.08, 0.02))) for k in shapes]
+    matches = np.array([[a == b for b in shapes] for a in shapes], float)
+    objs = [(body, kit_shapes.SYMMETRY[k]) for body, k in zip(objects, shapes)]
+    goal = GoalStep(objs, matches, targets, False, True, "pose", [], 1.0)
+    return Scene(Progress([goal]), objects, targets, [], [], tuple(shapes), tuple(shapes))
+
+
 # packing-boxes: the boxes of a k-d split of a container's inside, to be packed back into it
 MIN_SIDE, GAP = 0.05, 0.01  # a side is split only while longer than 2 MIN_SIDE; GAP between
 
@@ -281,7 +318,7 @@ def kd_split(rng, lo, hi) -> list[tuple[np.ndarray, np.ndarray]]:
     return kd_split(rng, lo, first_hi) + kd_split(rng, second_lo, hi)
 
 
-def packing_boxes(world: World, rng) -> Scene:
+def packing_boxes(world: World, rng, test: bool = False) -> Scene:
     """1.8: a fixed container (x, y ~ U[0.05, 0.30], 5 cm deep, 2 mm walls); its inside split
     into boxes (5 cm tall, sides 0.03-0.10) that are moved to free poses; one zone step: the
     fraction of the boxes' points inside the container's footprint. The packed poses are the
@@ -315,5 +352,6 @@ TASKS: dict[str, Task] = {
     "towers-of-hanoi": Task(towers_of_hanoi, max_steps=14),
     "align-box-corner": Task(align_box_corner, max_steps=3),
     "stack-block-pyramid": Task(stack_block_pyramid, max_steps=12),
+    "assembling-kits": Task(assembling_kits, max_steps=10),
     "packing-boxes": Task(packing_boxes, max_steps=20),
 }

@@ -163,14 +163,14 @@ class World:
             self._call("stepSimulation")
 
     def settle(self, max_steps: int = SETTLE_STEPS) -> int:
-        """Step until every movable body is slower than `SETTLE_SPEED` (at most `max_steps`);
-        the steps taken."""
+        """Step until every movable body is slower than `SETTLE_SPEED` (at least one step, so a
+        body released in the air has started to fall; at most `max_steps`); the steps taken."""
         movable = [b for b in self.bodies.values() if b.movable]
-        for k in range(max_steps):
+        for k in range(1, max_steps + 1):
+            self.step()
             speeds = [np.linalg.norm(self._call("getBaseVelocity", b.id)[0]) for b in movable]
             if all(s < SETTLE_SPEED for s in speeds):
                 return k
-            self.step()
         return max_steps
 
     def body_under(self, x: float, y: float) -> tuple[int, np.ndarray] | None:
