@@ -115,7 +115,7 @@ def test_the_suction_moves_a_box_and_turns_it(world):
 
 MAX_STEPS = {
     "block-insertion": 3, "place-red-in-green": 10, "towers-of-hanoi": 14, "align-box-corner": 3,
-    "stack-block-pyramid": 12, "assembling-kits": 10, "packing-boxes": 20,
+    "stack-block-pyramid": 12, "palletizing-boxes": 30, "assembling-kits": 10, "packing-boxes": 20,
 }  # fmt: skip
 # each oracle move's reward where it is fixed (red-in-green: 1/n_blocks; zones: a box's points)
 OBJECT_REWARDS = {"block-insertion": [1.0], "towers-of-hanoi": [1 / 7] * 7,
@@ -142,14 +142,15 @@ def oracle_episode(env, seed: int):
 
 @pytest.mark.parametrize("name", list(TASKS))
 def test_the_oracle_completes_every_task_in_its_number_of_moves(name):
-    """RAVENS.md 5, checks 1-3 on 4 test seeds: the oracle completes the episode (total reward
-    1, success), in Ravens' number of moves (1, n_blocks, 7, 1, 6, n_boxes), each move earning
-    its share; every object inside the workspace at the start; the same seed gives the same
-    observations."""
+    """RAVENS.md 5, checks 1-3 on 4 test seeds (2 for palletizing): the oracle completes the
+    episode (total reward 1, success), in Ravens' number of moves (1, n_blocks, 7, 1, 6, 18, 5,
+    n_boxes), each move earning its share; every object in the workspace inside it at the
+    start; the same seed gives the same observations."""
     env = RavensEnv(name)
     try:
         assert env.task.max_steps == MAX_STEPS[name]
-        for seed in (1, 3, 5, 7):
+        seeds = (1, 3) if name == "palletizing-boxes" else (1, 3, 5, 7)  # 2 s an episode
+        for seed in seeds:
             rewards, info, seen = oracle_episode(env, seed)
             assert info["success"] and info["score"] == pytest.approx(1.0)
             assert min(rewards) > 0 and sum(rewards) == pytest.approx(1.0)
@@ -159,9 +160,10 @@ def test_the_oracle_completes_every_task_in_its_number_of_moves(name):
             if name in OBJECT_REWARDS:
                 np.testing.assert_allclose(rewards, OBJECT_REWARDS[name], atol=1e-6)
             first = seen[0][: ROWS * FEATURES].reshape(ROWS, FEATURES)
-            objects = first[first[:, 1] == 1]
-            assert len(objects) == goal_objects and np.all(np.abs(objects[:, 5:7]) < 1)
-        np.testing.assert_array_equal(oracle_episode(env, 7)[2], seen)  # deterministic
+            objects = first[first[:, 1] == 1]  # palletizing: the boxes spawned, one
+            assert len(objects) == (1 if name == "palletizing-boxes" else goal_objects)
+            assert np.all(np.abs(objects[:, 5:7]) < 1)
+        np.testing.assert_array_equal(oracle_episode(env, seeds[-1])[2], seen)  # deterministic
     finally:
         env.close()
 
@@ -178,8 +180,8 @@ def test_actions_map_onto_the_workspace_and_back():
 @pytest.mark.parametrize("name", list(TASKS))
 def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
     """Wasted picks (empty table) until `max_steps` truncate with reward 0; the observation is
-    `OBS_DIM` finite numbers whose first row is a goal object; the same seed and actions give
-    the same observations."""
+    `OBS_DIM` finite numbers with a goal object's row, invalid rows all zero; the same seed
+    and actions give the same observations."""
     env = RavensEnv(name)
     try:
         runs = []
@@ -187,7 +189,8 @@ def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
             obs, info = env.reset(seed=3)
             seen = [obs]
             assert obs.shape == (OBS_DIM,) and np.all(np.isfinite(obs)) and not info["success"]
-            assert obs[:2].tolist() == [1.0, 1.0]  # valid, a goal object
+            table = obs[: ROWS * FEATURES].reshape(ROWS, FEATURES)
+            assert table[:, 1].sum() >= 1 and np.all(table[table[:, 0] == 0] == 0)
             wasted = primitive_to_action((0.26, -0.49), (0.5, 0.0), 0.0)
             for t in range(env.task.max_steps):
                 obs, reward, terminated, truncated, info = env.step(wasted)

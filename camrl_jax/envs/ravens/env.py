@@ -65,6 +65,8 @@ class RavensEnv(gym.Env):
         pick, place, theta = action_to_primitive(action)
         self.world.pick_place(pick, place, theta)
         reward = self.scene.progress.reward(self.world)
+        if self.task.after_reward is not None:
+            self.task.after_reward(self.world, self.scene, self.np_random)
         self.t += 1
         terminated = self.scene.progress.done()
         truncated = not terminated and self.t >= self.task.max_steps

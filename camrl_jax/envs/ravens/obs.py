@@ -12,7 +12,8 @@ A row, in a fixed order (goal objects, targets, zones, distractors, then zero pa
 y, z, group` with `x = (x - 0.5) / 0.25`, `y / 0.5`, `z / 0.15` (the workspace in [-1, 1]),
 sizes in decimetres and `group` the index that pairs objects with the targets they may take.
 The 4 global numbers: Ravens' cumulative reward so far, `t / max_steps`, the goal step's index
-over the number of steps, and the next palletizing box's index (0 elsewhere).
+over the number of steps, and the fraction of the palletizing boxes spawned so far (0
+elsewhere); a box not yet spawned has an all-zero row.
 """
 
 from __future__ import annotations
@@ -41,10 +42,13 @@ def row(pose, size, kind: str, group: int) -> np.ndarray:
 def observe(world: World, scene, t: int, max_steps: int, steps_total: int) -> np.ndarray:
     """`[OBS_DIM]` float32 of `scene` (a `tasks.Scene`) at step `t`; `steps_total`: the number
     of goal steps the task started with."""
-    rows, size_of = [], {}
+    rows, size_of, waiting = [], {}, set(scene.pending or ())
     for k, body in enumerate(scene.objects):
         size = world.bodies[body].size
         size_of.setdefault(scene.group(k), size)  # a target has its group's objects' size
+        if body in waiting:  # not yet in the workspace (palletizing): an invalid row
+            rows.append(np.zeros(FEATURES))
+            continue
         rows.append(row(world.pose(body), size, "object", scene.group(k)))
     for k, target in enumerate(scene.targets):
         group = scene.target_group(k)
@@ -59,5 +63,6 @@ def observe(world: World, scene, t: int, max_steps: int, steps_total: int) -> np
     table[: len(rows)] = rows
     progress = scene.progress
     step = steps_total - len(progress.goals)
-    globals_ = [progress.rewards, t / max_steps, step / max(steps_total, 1), 0.0]
+    spawned = 1 - len(waiting) / len(scene.objects) if scene.pending is not None else 0.0
+    globals_ = [progress.rewards, t / max_steps, step / max(steps_total, 1), spawned]
     return np.concatenate([table.reshape(-1), globals_]).astype(np.float32)

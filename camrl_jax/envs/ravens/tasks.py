@@ -1,8 +1,9 @@
 """Ravens' tasks, each a `reset(world, rng) -> Scene` with the numbers of `RAVENS.md` section 1
 (objects, sizes, goals, tolerances) and its `max_steps`. Built so far: block-insertion (1.1),
 place-red-in-green (1.2), towers-of-hanoi (1.3), align-box-corner (1.4), stack-block-pyramid
-(1.5), assembling-kits (1.7) and packing-boxes (1.8). A reset takes `test` (evaluation
-episodes): only assembling-kits reads it (Ravens' `mode='test'`, the unseen shapes).
+(1.5), palletizing-boxes (1.6), assembling-kits (1.7) and packing-boxes (1.8). A reset takes
+`test` (evaluation episodes): only assembling-kits reads it (Ravens' `mode='test'`, the unseen
+shapes).
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ class Scene(NamedTuple):
     distractors: list
     groups: tuple = ()
     target_groups: tuple = ()
+    pending: list | None = None  # bodies not yet in the workspace, in spawning order
 
     def group(self, k: int) -> int:
         return self.groups[k] if self.groups else 0
@@ -43,10 +45,12 @@ class Scene(NamedTuple):
 
 
 class Task(NamedTuple):
-    """A task: its `reset` and Ravens' `max_steps`."""
+    """A task: its `reset`, Ravens' `max_steps` and what runs after every `reward()` (Ravens'
+    palletizing spawns its next box there)."""
 
     reset: Callable[[World, np.random.Generator, bool], Scene]
     max_steps: int
+    after_reward: Callable[[World, Scene, np.random.Generator], None] | None = None
 
 
 SCENE_TRIES = 20  # draws of a scene before a reset gives up
@@ -299,6 +303,76 @@ def assembling_kits(world: World, rng, test: bool = False) -> Scene:
     return Scene(Progress([goal]), objects, targets, [], [], tuple(shapes), tuple(shapes))
 
 
+# palletizing-boxes: 18 boxes, spawned one at a time, stacked onto a fixed pallet
+PALLET = ((0.5, 0.25, 0.02), (0.0, 0.0, 0.0, 1.0))
+PALLET_ZONE = (0.3, 0.25)  # the zone's footprint (Ravens' zone_size (0.3, 0.25, 0.25))
+STACK, STACK_DIM, STACK_MARGIN = 0.19, (2, 3, 3), 0.01
+SPAWN = (0.5, -0.25, 0.1)  # where the next box appears
+
+
+def palletizing_boxes(world: World, rng, test: bool = False) -> Scene:
+    """1.6: the full stack of 18 boxes (0.09 x 0.0567 x 0.0567, layers transposed) is built on
+    the pallet and taken down from the top in a random order (each box's pose saved, the box
+    put 10 m away), and that order reversed is the spawning order; one zone step (every box's
+    points inside the pallet's footprint). `spawn_box` puts the next box in the workspace."""
+    p = world.p
+    world.box((0.3, 0.25, 0.0375), PALLET, mass=0.0)
+    dims = list(STACK_DIM)
+    size = [(STACK - (d - 1) * STACK_MARGIN) / d for d in dims]
+    boxes, layers = [], []
+    for z in range(dims[2]):
+        dims[0], dims[1] = dims[1], dims[0]  # every layer transposed
+        size[0], size[1] = size[1], size[0]
+        layer = []
+        for y in range(dims[1]):
+            for x in range(dims[0]):
+                position = [(k + 0.5) * s for k, s in zip((x, y, z), size)]
+                position[0] += x * STACK_MARGIN - STACK / 2
+                position[1] += y * STACK_MARGIN - STACK / 2
+                position[2] += z * STACK_MARGIN + 0.03
+                pose = p.multiplyTransforms(*PALLET, position, (0, 0, 0, 1))
+                layer.append(world.box(tuple(size), pose, 0.1, 1.0))
+        boxes += layer
+        layers.append(layer)
+    targets, order = {}, []
+    for layer in reversed(layers):  # the top layer first, each in a random order
+        for k in rng.permutation(len(layer)):
+            body = layer[k]
+            targets[body] = world.pose(body)
+            position, orientation = targets[body]
+            world.p.resetBasePositionAndOrientation(
+                body, (position[0], position[1] - 10, position[2]), orientation,
+                physicsClientId=world.client,
+            )  # fmt: skip
+            order.append(body)
+    zone = (PALLET, PALLET_ZONE)
+    objs = [(b, 0.0) for b in boxes]
+    n = len(boxes)
+    goal = GoalStep(objs, np.eye(n), [targets[b] for b in boxes], False, True, "zone", [zone], 1.0)
+    scene = Scene(Progress([goal]), boxes, [], [zone], [], pending=order[::-1])
+    spawn_box(world, scene, rng)
+    return scene
+
+
+def spawn_box(world: World, scene: Scene, rng) -> None:
+    """Ravens' `spawn_box` (after the reset and every `reward()`): with the goal open and no
+    goal box in the workspace's near half (y in [-0.5, 0]), the next box appears at `SPAWN`
+    with a random yaw and settles; with none left to spawn the goal is dropped ("palletized
+    boxes toppled"), which ends the episode. (Ravens always runs 480 simulation steps here; the
+    world is already at rest unless a box appeared.)"""
+    if not scene.progress.goals:
+        return
+    if not scene.pending:
+        scene.progress.goals.clear()
+        return
+    boxes = [body for body, _ in scene.progress.goals[0].objs]
+    if all(not -0.5 <= world.pose(body)[0][1] <= 0 for body in boxes):
+        body = scene.pending.pop(0)
+        turn = yaw_quaternion(rng.uniform(0, 2 * math.pi))
+        world.p.resetBasePositionAndOrientation(body, SPAWN, turn, physicsClientId=world.client)
+        world.settle()
+
+
 # packing-boxes: the boxes of a k-d split of a container's inside, to be packed back into it
 MIN_SIDE, GAP = 0.05, 0.01  # a side is split only while longer than 2 MIN_SIDE; GAP between
 
@@ -352,6 +426,7 @@ TASKS: dict[str, Task] = {
     "towers-of-hanoi": Task(towers_of_hanoi, max_steps=14),
     "align-box-corner": Task(align_box_corner, max_steps=3),
     "stack-block-pyramid": Task(stack_block_pyramid, max_steps=12),
+    "palletizing-boxes": Task(palletizing_boxes, max_steps=30, after_reward=spawn_box),
     "assembling-kits": Task(assembling_kits, max_steps=10),
     "packing-boxes": Task(packing_boxes, max_steps=20),
 }

@@ -181,9 +181,13 @@ class World:
         return hit[0], np.asarray(hit[3])
 
     def surface_point(self, body: int, rng: np.random.Generator, tries: int = 200):
-        """A point of `body`'s top surface seen from above, uniform over it (rejection sampling
-        of rays inside its bounding box: the oracle's pick), or None."""
+        """A point of `body`'s top surface seen from above inside the workspace, uniform over
+        it (rejection sampling of rays inside its bounding box: the oracle's pick, which sees
+        the workspace's heightmap only), or None."""
         lo, hi = (np.asarray(v) for v in self._call("getAABB", body))
+        lo, hi = np.maximum(lo[:2], BOUNDS[:2, 0]), np.minimum(hi[:2], BOUNDS[:2, 1])
+        if np.any(lo >= hi):
+            return None
         for _ in range(tries):
             x, y = rng.uniform(lo[:2], hi[:2])
             under = self.body_under(x, y)
