@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
+from camrl_jax.envs.ravens.bodies import bowl
 from camrl_jax.envs.ravens.env import RavensEnv, action_to_primitive, primitive_to_action
 from camrl_jax.envs.ravens.goals import (
     NO_SYMMETRY,
@@ -21,7 +22,7 @@ from camrl_jax.envs.ravens.goals import (
 )
 from camrl_jax.envs.ravens.obs import FEATURES, OBS_DIM, ROWS
 from camrl_jax.envs.ravens.oracle import oracle_action
-from camrl_jax.envs.ravens.tasks import TASKS, bowl, kd_split
+from camrl_jax.envs.ravens.tasks import TASKS, kd_split
 from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
 
 
@@ -116,7 +117,10 @@ def test_the_suction_moves_a_box_and_turns_it(world):
 MAX_STEPS = {
     "block-insertion": 3, "place-red-in-green": 10, "towers-of-hanoi": 14, "align-box-corner": 3,
     "stack-block-pyramid": 12, "palletizing-boxes": 30, "assembling-kits": 10, "packing-boxes": 20,
+    "manipulating-rope": 20, "sweeping-piles": 20,
 }  # fmt: skip
+# the oracle completes these every time (RAVENS.md 5, check 1); rope and sweeping mostly
+PARTIAL = ("manipulating-rope", "sweeping-piles")
 # each oracle move's reward where it is fixed (red-in-green: 1/n_blocks; zones: a box's points)
 OBJECT_REWARDS = {"block-insertion": [1.0], "towers-of-hanoi": [1 / 7] * 7,
                   "align-box-corner": [1.0], "stack-block-pyramid": [1 / 6] * 6,
@@ -140,7 +144,16 @@ def oracle_episode(env, seed: int):
     return rewards, info, np.stack(seen)
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+def test_the_ten_tasks_in_the_paper_s_order():
+    assert list(TASKS) == [
+        "block-insertion", "place-red-in-green", "towers-of-hanoi", "align-box-corner",
+        "stack-block-pyramid", "palletizing-boxes", "assembling-kits", "packing-boxes",
+        "manipulating-rope", "sweeping-piles",
+    ]  # fmt: skip
+    assert {name: task.max_steps for name, task in TASKS.items()} == MAX_STEPS
+
+
+@pytest.mark.parametrize("name", [n for n in TASKS if n not in PARTIAL])
 def test_the_oracle_completes_every_task_in_its_number_of_moves(name):
     """RAVENS.md 5, checks 1-3 on 4 test seeds (2 for palletizing): the oracle completes the
     episode (total reward 1, success), in Ravens' number of moves (1, n_blocks, 7, 1, 6, 18, 5,
@@ -168,6 +181,22 @@ def test_the_oracle_completes_every_task_in_its_number_of_moves(name):
         env.close()
 
 
+@pytest.mark.parametrize(("name", "seed", "moves"), [("manipulating-rope", 5, 4),
+                                                      ("sweeping-piles", 1, None)])  # fmt: skip
+def test_the_oracle_drags_the_rope_and_sweeps_the_pile_into_place(name, seed, moves):
+    """Rope (dragged, the farthest bead to its nearest free target; increments go negative when
+    a drag pulls placed beads away) and sweeping (the farthest cube pushed towards the zone's
+    centre) on a test seed the oracle completes (it does not complete every one: README): the
+    increments sum to the total, success within the limit."""
+    env = RavensEnv(name)
+    try:
+        rewards, info, _ = oracle_episode(env, seed)
+        assert info["success"] and sum(rewards) == pytest.approx(info["score"], abs=1e-6)
+        assert len(rewards) == moves if moves else len(rewards) <= env.task.max_steps
+    finally:
+        env.close()
+
+
 def test_actions_map_onto_the_workspace_and_back():
     pick, place, theta = action_to_primitive([-1, 1, 1, -1, 0.5])
     assert pick == (0.25, 0.5) and place == (0.75, -0.5) and theta == pytest.approx(math.pi / 2)
@@ -177,7 +206,7 @@ def test_actions_map_onto_the_workspace_and_back():
     assert back[2] == pytest.approx(-math.pi / 2, abs=1e-6)  # wrapped to (-pi, pi]
 
 
-@pytest.mark.parametrize("name", list(TASKS))
+@pytest.mark.parametrize("name", [n for n in TASKS if n != "sweeping-piles"])  # its pile: 52 s
 def test_the_env_steps_rewards_truncates_and_repeats_itself(name):
     """Wasted picks (empty table) until `max_steps` truncate with reward 0; the observation is
     `OBS_DIM` finite numbers with a goal object's row, invalid rows all zero; the same seed

@@ -63,7 +63,10 @@ class RavensEnv(gym.Env):
 
     def step(self, action):
         pick, place, theta = action_to_primitive(action)
-        self.world.pick_place(pick, place, theta)
+        if self.task.primitive == "push":  # pick and place: where the push starts and ends
+            self.world.push(pick, place)
+        else:
+            self.world.pick_place(pick, place, theta, drag=self.task.primitive == "drag")
         reward = self.scene.progress.reward(self.world)
         if self.task.after_reward is not None:
             self.task.after_reward(self.world, self.scene, self.np_random)

@@ -13,7 +13,9 @@ replaces Ravens' UR5:
 - `pick_place(pick_xy, place_xy, theta)`: one primitive (section 4.4): a ray picks the first
   body under `pick_xy` (a movable one is held by a fixed constraint, else the step is wasted),
   lifts it, carries it above everything under its footprint at `place_xy` turned by `theta`,
-  lowers it until it touches something and releases it; then `settle`.
+  lowers it until it touches something and releases it; then `settle`. With `drag` (the
+  rope) it is lifted 2 cm only and dragged there;
+- `push(start_xy, end_xy)`: Ravens' spatula push (sweeping).
 
 Poses are `(position (3,), quaternion xyzw (4,))` tuples of floats, as PyBullet returns them.
 """
@@ -36,6 +38,10 @@ LIFT = 0.05  # m lifted before the carry
 CLEARANCE = 0.02  # m above the highest surface under the footprint before lowering
 LOWER_STEP = 0.002  # m per simulation step while lowering
 MAX_LOWER_STEPS = 400
+DRAG_LIFT, DRAG_SPEED = 0.02, 0.3  # the rope's primitive: m lifted, m/s
+SPATULA_HALF = (0.0025, 0.025, 0.055)  # the blade: thickness along the push, width, height
+PUSH_BEHIND, PUSH_SHORT = 0.02, 0.05  # m: the push starts behind its start, ends short of its end
+PUSH_SPEED, PUSH_FORCE = 0.2, 500.0  # m/s; N, the blade's constraint
 
 
 def pybullet():
@@ -195,8 +201,11 @@ class World:
                 return under[1]
         return None
 
-    def pick_place(self, pick_xy, place_xy, theta: float) -> bool:
-        """One pick-and-place primitive (module docstring); whether something was picked."""
+    def pick_place(self, pick_xy, place_xy, theta: float, drag: bool = False) -> bool:
+        """One pick-and-place primitive (module docstring); whether something was picked.
+        `drag` (the rope's primitive, Ravens' `PickPlace(height=0.02, speed=0.001)`): lifted
+        `DRAG_LIFT` only and moved at `DRAG_SPEED` the whole way, so what hangs on it follows,
+        instead of carried above everything."""
         under = self.body_under(*pick_xy)
         if under is None or not self.bodies[under[0]].movable:
             self.settle()
@@ -220,22 +229,61 @@ class World:
             parentFrameOrientation=local_orientation,
         )
         self._call("changeConstraint", grip, maxForce=SUCTION_FORCE)
-        lifted = point + np.array([0.0, 0.0, LIFT])
+        lifted = point + np.array([0.0, 0.0, DRAG_LIFT if drag else LIFT])
         self._move(grip, point, lifted, [0, 0, 0, 1], 0.25)
         turn = yaw_quaternion(theta)
+        if drag:
+            above = np.array([place_xy[0], place_xy[1], lifted[2]])
+            self._move(grip, lifted, above, turn, DRAG_SPEED)
+            return self._lower_and_release(body, grip, above, turn)
         grip_height = lifted[2] - self._bottom(body)  # of the pivot above the body's bottom
         height = self._surface_under(body, place_xy) + CLEARANCE + grip_height
         above = np.array([place_xy[0], place_xy[1], height])
         self._teleport(body, grip, above, turn, local_point, local_orientation)
+        return self._lower_and_release(body, grip, above, turn)
+
+    def _lower_and_release(self, body, grip, pivot, turn) -> bool:
+        """Lower the held `body` until it touches something, release it and settle."""
         for _ in range(MAX_LOWER_STEPS):
             if self._touching(body):
                 break
-            above[2] -= LOWER_STEP
-            self._drive(grip, above, turn)
+            pivot[2] -= LOWER_STEP
+            self._drive(grip, pivot, turn)
             self.step()
         self._call("removeConstraint", grip)
         self.settle()
         return True
+
+    def push(self, start_xy, end_xy) -> None:
+        """Ravens' `push` with its spatula (a 0.05 m wide, 0.005 m thick, 0.11 m tall blade held
+        by a stiff constraint): down `PUSH_BEHIND` behind `start_xy` with the blade across the
+        push, along the table to `PUSH_SHORT` short of `end_xy` at `PUSH_SPEED`, then up and
+        away; then `settle`."""
+        start, end = np.asarray(start_xy, float), np.asarray(end_xy, float)
+        direction = end - start
+        length = np.linalg.norm(direction)
+        if length < 1e-6:
+            self.settle()
+            return
+        direction /= length
+        begin, finish = start - PUSH_BEHIND * direction, end - PUSH_SHORT * direction
+        yaw = math.atan2(direction[1], direction[0])
+        turn = yaw_quaternion(yaw)
+        shape = self._call("createCollisionShape", self.p.GEOM_BOX, halfExtents=SPATULA_HALF)
+        height = SPATULA_HALF[2] + 0.001  # the blade's bottom just above the table
+        blade = self._call(
+            "createMultiBody", 0.1, shape, basePosition=[*begin, height], baseOrientation=turn
+        )
+        hold = self._call(
+            "createConstraint", blade, -1, -1, -1, self.p.JOINT_FIXED, [0, 0, 0],
+            parentFramePosition=[0, 0, 0], childFramePosition=[*begin, height],
+            childFrameOrientation=turn,
+        )  # fmt: skip
+        self._call("changeConstraint", hold, maxForce=PUSH_FORCE)
+        self._move(hold, np.array([*begin, height]), np.array([*finish, height]), turn, PUSH_SPEED)
+        self._call("removeConstraint", hold)
+        self._call("removeBody", blade)
+        self.settle()
 
     def _move(self, grip, start, end, orientation, speed: float) -> None:
         """Drive the held pivot from `start` to `end` at `speed` m/s."""
