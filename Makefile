@@ -34,6 +34,8 @@ SEEDS ?=
 PRESETS ?=
 DISTRAL_GRID ?=
 BASELINE ?=
+# make oracle: Ravens' oracle, test-seed episodes per task (experiments/oracle.py)
+EPISODES ?=
 # make figures: one or more run directories (seeds of one configuration)
 RUN ?=
 # any further flags, e.g. ARGS="--sac.batch-size 256 --camrl.mu1 0.1" (run.py --help)
@@ -48,10 +50,11 @@ experiment_vars := $(RUN_SETTING_VARS) ALGO PRESET SEEDS RESUME ARGS
 compare_vars := $(RUN_SETTING_VARS) ALGOS PRESET SEEDS PRESETS DISTRAL_GRID BASELINE ARGS
 study_vars := STUDY TASKS EPOCHS SEEDS SEED OUT ENVS EVAL_EPISODES FINAL_EVAL_EPISODES ARGS
 figures_vars := RUN
+oracle_vars := TASKS EPISODES OUT
 bench_vars := TASKS
 test_vars := TEST_WORKERS
 USER_VARS := $(sort PYTHON $(experiment_vars) $(compare_vars) $(study_vars) $(figures_vars) \
-	$(bench_vars) $(test_vars))
+	$(bench_vars) $(test_vars) $(oracle_vars))
 BOOLEAN_VARS := OMEGA_THROUGH_ADAM RESUME OVERLAP DISTRAL_GRID
 # (MAKEOVERRIDES splits a value with spaces into more words: only NAME=... words count)
 given_vars := $(filter-out -%,$(foreach v,$(MAKEOVERRIDES),\
@@ -91,7 +94,7 @@ COMPARE_ARGS = $(RUN_SETTINGS) --algos $(ALGOS) $(call flag,PRESET,--preset) \
 	$(call flag,SEEDS,--seeds) $(call flag,PRESETS,--presets) \
 	$(call bool_flag,DISTRAL_GRID,--distral-grid) $(call flag,BASELINE,--baseline) $(ARGS)
 
-.PHONY: help setup test experiment compare study figures bench lint format clean
+.PHONY: help setup test experiment compare study figures oracle bench lint format clean
 
 help:
 	@echo "make experiment   train one run (default: CAMRL on MT10, 150 epochs); writes runs/<name>/"
@@ -99,6 +102,7 @@ help:
 	@echo "make compare      several algorithms / presets, same tasks, seeds and budget; tables"
 	@echo "make study        a pre-registered CAMRL-against-SAC study (TASKS=mt3 EPOCHS=30 SEEDS=5)"
 	@echo "make figures      figures of RUN=\"<run> [<run> ...]\""
+	@echo "make oracle       Ravens' oracle on test seeds (TASKS=ravens10 EPISODES=100): oracle.json"
 	@echo "make bench        update and end-to-end throughput benchmarks"
 	@echo "make lint|format  ruff; make setup: the .venv; make clean: remove it"
 	@echo ""
@@ -122,6 +126,7 @@ help:
 	@echo "  experiment: $(sort $(experiment_vars))"
 	@echo "  compare: $(sort $(compare_vars))"
 	@echo "  study: $(sort $(study_vars));  figures: $(figures_vars);  bench: $(bench_vars);  test: $(test_vars)"
+	@echo "  oracle: $(sort $(oracle_vars))"
 	@echo "exit status: the run's own (2 bad input, 1 NaN stop, 130/143 interrupted) with"
 	@echo "  .venv/bin/python experiments/run.py; make reports any failure as 2 (GNU make's rule)"
 
@@ -165,6 +170,10 @@ study: setup
 
 figures: setup
 	$(PY) experiments/figures.py $(RUN)
+
+oracle: setup
+	$(PY) experiments/oracle.py $(call flag,TASKS,--tasks) $(call flag,EPISODES,--episodes) \
+		$(call flag,OUT,--out)
 
 bench: setup
 	$(PY) experiments/bench.py update --tasks 10 --batch 128 --algo all

@@ -29,10 +29,12 @@ import tyro
 from camrl_jax.config import (
     NETS,
     PAPER_PROTOCOL,
+    SUITE_DEFAULTS,
     ConfigError,
     TrainConfig,
     preset,
 )
+from camrl_jax.envs.registry import suite_of_tasks
 from camrl_jax.run_dir import has_checkpoint, is_run_dir
 
 Options = TypeVar("Options")
@@ -47,8 +49,9 @@ def parse(
     prog: str | None = None,
 ) -> tuple[Options, TrainConfig]:
     """`(options, config)` from `argv`: `options_type`'s fields and every `TrainConfig` field as
-    flags, the config's defaults being `defaults` (default `TrainConfig()`) changed by
-    `--preset`, `--net` (where `options_type` has them) and a resumable `--out` or a seed group
+    flags, the config's defaults being `defaults` (default `TrainConfig()`) changed by the suite
+    of `--tasks` (`config.SUITE_DEFAULTS`), `--preset`, `--net` (where `options_type` has them)
+    and a resumable `--out` or a seed group
     (module docstring). A bad preset, stored config or flag raises ConfigError in one line
     (tyro's own report of a bad flag condensed: `_one_line`)."""
     early = _early_options(options_type, argv)
@@ -56,6 +59,9 @@ def parse(
     stored = stored_run_config(early.out) if early.out else None
     group = seed_group(early.out) if early.out and stored is None else None
     option_defaults = {}
+    suite = suite_of_tasks(early.tasks or base.tasks)
+    if stored is None and group is None and suite in SUITE_DEFAULTS:
+        base = base.replace(**SUITE_DEFAULTS[suite])
     if stored is not None:
         base = stored
     if group is not None:
@@ -114,13 +120,14 @@ def _has_field(options_type: type, name: str) -> bool:
 
 
 def _early_options(options_type: type, argv: list[str] | None) -> argparse.Namespace:
-    """`--preset`, `--net` (None where not given or not an option of `options_type`) and
-    `--out`, read before the rest: they change the defaults."""
+    """`--preset`, `--net` (None where not given or not an option of `options_type`), `--out`
+    and `--tasks`, read before the rest: they change the defaults."""
     early = argparse.ArgumentParser(add_help=False, allow_abbrev=False)
     for name in ("preset", "net"):
         if _has_field(options_type, name):
             early.add_argument(f"--{name}")
     early.add_argument("--out")
+    early.add_argument("--tasks")
     known, _ = early.parse_known_args(argv)
     for name in ("preset", "net"):
         known.__dict__.setdefault(name, None)

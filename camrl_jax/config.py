@@ -141,6 +141,15 @@ PRESETS: dict[str, dict] = {
 NETS: dict[str, tuple[int, ...]] = {"paper": (128, 64, 32, 16), "metaworld": (400, 400, 400)}
 
 
+# A suite's own defaults of the run settings, where TrainConfig's (sized to Meta-World: K = 500
+# steps an epoch, 5000 random prefill steps) would not fit it. Ravens: a step is one
+# pick-and-place, 4 ms (insertion) to 0.6 s (sweeping) of CPU, and an episode 3 to 30 steps, so
+# an epoch of about one episode (RAVENS.md 4.5), updates every 10 steps and 300 random
+# prefill steps (500 and 5000 would take sweeping 5 and 50 minutes).
+SUITE_DEFAULTS: dict[str, dict] = {
+    "ravens": {"steps_per_epoch": 30, "update_every": 10, "prefill": 300},
+}
+
 # PRESET=paper: the paper's protocol on top of its hyper-parameters (experiments/run.py).
 PAPER_PROTOCOL = {"epochs": 10_000, "seeds": 5}
 
@@ -156,7 +165,8 @@ def preset(name: str, **changes) -> CAMRLConfig:
 class TrainConfig:
     """One training run: suite, algorithm, budget, evaluation and output."""
 
-    tasks: str = "mt10"  # mt10 mt50 mt3 mt1 minigrid9 cheetah-vel ant-dir atari10, or a,b,c names
+    # mt10 mt50 mt3 mt1 minigrid9 cheetah-vel ant-dir atari10 ravens10, or a,b,c task names
+    tasks: str = "mt10"
     algo: str = "camrl"  # camrl sac ac mtsac mhsac pcgrad distral softmodule yolor
     # per-task networks (sac, camrl, distral's task policies, ac): 'shared', every task's from
     # one draw (SPEC section 1), or 'independent', each task's from a draw of its own

@@ -66,8 +66,8 @@ def test_bad_input_from_the_command_line_has_no_traceback():
     assert "Traceback" not in proc.stderr
     assert proc.stderr.strip().splitlines() == [
         "error: unknown task set 'nope'; valid choices: mt1, mt3, mt10, mt50, minigrid9, "
-        "cheetah-vel, ant-dir, atari10, or a comma-separated list of task names (MT50's "
-        "Meta-World v3 tasks, or minigrid9's MiniGrid ids)"
+        "cheetah-vel, ant-dir, atari10, ravens10, or a comma-separated list of task names (MT50's "
+        "Meta-World v3 tasks, minigrid9's MiniGrid ids or ravens10's tasks)"
     ]
 
 

@@ -5,11 +5,14 @@ their goal (one oracle move)."""
 from __future__ import annotations
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
 from camrl_jax.envs.ravens.bodies import bowl
 from camrl_jax.envs.ravens.env import RavensEnv, action_to_primitive, primitive_to_action
@@ -276,3 +279,46 @@ def test_assembling_kits_draws_the_test_shapes_in_evaluation_episodes():
             assert hit == body and point[2] == pytest.approx(0.02, abs=0.002)
     finally:
         env.close()
+
+
+def test_the_ravens10_suite_steps_its_ten_tasks_and_evaluates_on_test_scenes():
+    """`make_env('ravens10')` (sync): 10 tasks of 732 observations and 5 actions, episodes up
+    to 30 steps; inside `evaluation()` a reset draws an evaluation scene (the kits' unseen
+    shapes); a run's defaults for the suite (`SUITE_DEFAULTS`) unless given."""
+    from camrl_jax.envs import make_env
+
+    env = make_env("ravens10", seed=0, vector_strategy="sync")
+    try:
+        assert env.task_names == tuple(TASKS) and (env.obs_dim, env.act_dim) == (OBS_DIM, 5)
+        assert env.max_episode_steps == 30 and env.get_state() is None
+        obs = env.reset()
+        assert obs.shape == (10, OBS_DIM) and np.all(np.isfinite(obs))
+        kits = env.task_names.index("assembling-kits")
+        with env.evaluation():
+            env.reset_task(kits)
+            assert set(env.vector_env.envs[kits].unwrapped.scene.groups) <= set(range(14, 20))
+        assert not env.vector_env.envs[kits].unwrapped.test_mode
+    finally:
+        env.close()
+    import run
+
+    assert run.parse_args(["--tasks", "ravens10"])[1].steps_per_epoch == 30
+    assert run.parse_args(["--tasks", "towers-of-hanoi", "--prefill", "400"])[1].prefill == 400
+    assert run.parse_args([])[1].steps_per_epoch == 500
+
+
+def test_make_oracle_writes_its_table_as_plain_numbers(tmp_path):
+    """`experiments/oracle.py` (`make oracle`): `oracle.json` per task with plain numbers, read
+    back as a user would; a task set of another suite is refused in one line."""
+    import json
+
+    import oracle
+
+    assert (
+        oracle.main(["--tasks", "block-insertion", "--episodes", "2", "--out", str(tmp_path)]) == 0
+    )
+    table = json.loads((tmp_path / "oracle.json").read_text())
+    row = table["block-insertion"]
+    assert row["episodes"] == 2 and row["completion"] == 1.0 and row["mean_length"] == 1.0
+    assert row["mean_total_reward"] == pytest.approx(1.0) and row["cpu_s_per_episode"] > 0
+    assert oracle.main(["--tasks", "mt3", "--episodes", "1", "--out", str(tmp_path)]) == 2

@@ -82,6 +82,10 @@ def _build(suite_name, suite, seed, vector_strategy, curriculum, tasks) -> TaskE
         from camrl_jax.envs.brax import make_brax_env
 
         return make_brax_env(suite_name, seed=seed)
+    if suite == "ravens":
+        from camrl_jax.envs.ravens.suite import make_ravens_env
+
+        return make_ravens_env(suite_name, seed=seed, vector_strategy=vector_strategy)
     if suite == "atari":
         from camrl_jax.envs.atari import make_atari_env
 

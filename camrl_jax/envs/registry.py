@@ -126,6 +126,20 @@ ATARI10_TASKS: tuple[str, ...] = tuple(
     )
 )
 
+# The paper's ten Ravens tasks, in its order, re-created on PyBullet (camrl_jax.envs.ravens).
+RAVENS10_TASKS: tuple[str, ...] = (
+    "block-insertion",
+    "place-red-in-green",
+    "towers-of-hanoi",
+    "align-box-corner",
+    "stack-block-pyramid",
+    "palletizing-boxes",
+    "assembling-kits",
+    "packing-boxes",
+    "manipulating-rope",
+    "sweeping-piles",
+)
+
 TASK_SETS: MappingProxyType[str, TaskSet] = MappingProxyType(
     {
         "mt1": TaskSet("metaworld", ("reach-v3",)),
@@ -136,6 +150,7 @@ TASK_SETS: MappingProxyType[str, TaskSet] = MappingProxyType(
         "cheetah-vel": TaskSet("brax", CHEETAH_VEL_TASKS),
         "ant-dir": TaskSet("brax", ANT_DIR_TASKS),
         "atari10": TaskSet("atari", ATARI10_TASKS),
+        "ravens10": TaskSet("ravens", RAVENS10_TASKS),
     }
 )
 """All task sets, keyed by lower-case name (read-only)."""
@@ -143,7 +158,7 @@ TASK_SETS: MappingProxyType[str, TaskSet] = MappingProxyType(
 
 # Suites whose single tasks can be listed in TASKS (`get_task_set`): the tasks a list may name.
 LISTABLE: MappingProxyType[str, tuple[str, ...]] = MappingProxyType(
-    {"metaworld": MT50_TASKS, "minigrid": MINIGRID9_TASKS}
+    {"metaworld": MT50_TASKS, "minigrid": MINIGRID9_TASKS, "ravens": RAVENS10_TASKS}
 )
 
 
@@ -181,7 +196,7 @@ def _listed_tasks(name) -> tuple[str, tuple[str, ...]]:
 
     valid = (
         f"valid choices: {', '.join(TASK_SETS)}, or a comma-separated list of task names (MT50's "
-        "Meta-World v3 tasks, or minigrid9's MiniGrid ids)"
+        "Meta-World v3 tasks, minigrid9's MiniGrid ids or ravens10's tasks)"
     )
     if not isinstance(name, str) or not name.strip():
         raise UnknownTaskSetError(f"unknown task set {name!r}; {valid}")

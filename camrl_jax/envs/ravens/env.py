@@ -52,11 +52,13 @@ class RavensEnv(gym.Env):
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
         self.world = World()
         self.scene, self.t, self.steps_total = None, 0, 0
+        self.test_mode = False  # resets draw evaluation scenes (the suite's `evaluation()`)
 
     def reset(self, *, seed=None, options=None):
-        """`options={'test': True}`: an evaluation episode (assembling-kits' unseen shapes)."""
+        """`options={'test': True}` (or `test_mode`): an evaluation episode (assembling-kits'
+        unseen shapes)."""
         super().reset(seed=seed)
-        test = bool((options or {}).get("test", False))
+        test = bool((options or {}).get("test", self.test_mode))
         self.scene = draw_scene(self.world, self.task, self.np_random, test)
         self.t, self.steps_total = 0, len(self.scene.progress.goals)
         return self._observe(), {"success": False, "score": 0.0}
