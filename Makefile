@@ -36,6 +36,8 @@ DISTRAL_GRID ?=
 BASELINE ?=
 # make oracle: Ravens' oracle, test-seed episodes per task (experiments/oracle.py)
 EPISODES ?=
+# make demos: oracle demonstrations kept per task (experiments/demos.py)
+DEMOS ?=
 # make figures: one or more run directories (seeds of one configuration)
 RUN ?=
 # any further flags, e.g. ARGS="--sac.batch-size 256 --camrl.mu1 0.1" (run.py --help)
@@ -51,10 +53,11 @@ compare_vars := $(RUN_SETTING_VARS) ALGOS PRESET SEEDS PRESETS DISTRAL_GRID BASE
 study_vars := STUDY TASKS EPOCHS SEEDS SEED OUT ENVS EVAL_EPISODES FINAL_EVAL_EPISODES ARGS
 figures_vars := RUN
 oracle_vars := TASKS EPISODES OUT
+demos_vars := TASKS DEMOS OUT
 bench_vars := TASKS
 test_vars := TEST_WORKERS
 USER_VARS := $(sort PYTHON $(experiment_vars) $(compare_vars) $(study_vars) $(figures_vars) \
-	$(bench_vars) $(test_vars) $(oracle_vars))
+	$(bench_vars) $(test_vars) $(oracle_vars) $(demos_vars))
 BOOLEAN_VARS := OMEGA_THROUGH_ADAM RESUME OVERLAP DISTRAL_GRID
 # (MAKEOVERRIDES splits a value with spaces into more words: only NAME=... words count)
 given_vars := $(filter-out -%,$(foreach v,$(MAKEOVERRIDES),\
@@ -94,7 +97,7 @@ COMPARE_ARGS = $(RUN_SETTINGS) --algos $(ALGOS) $(call flag,PRESET,--preset) \
 	$(call flag,SEEDS,--seeds) $(call flag,PRESETS,--presets) \
 	$(call bool_flag,DISTRAL_GRID,--distral-grid) $(call flag,BASELINE,--baseline) $(ARGS)
 
-.PHONY: help setup test experiment compare study figures oracle bench lint format clean
+.PHONY: help setup test experiment compare study figures oracle demos bench lint format clean
 
 help:
 	@echo "make experiment   train one run (default: CAMRL on MT10, 150 epochs); writes runs/<name>/"
@@ -103,6 +106,7 @@ help:
 	@echo "make study        a pre-registered CAMRL-against-SAC study (TASKS=mt3 EPOCHS=30 SEEDS=5)"
 	@echo "make figures      figures of RUN=\"<run> [<run> ...]\""
 	@echo "make oracle       Ravens' oracle on test seeds (TASKS=ravens10 EPISODES=100): oracle.json"
+	@echo "make demos        Ravens' oracle demonstrations (TASKS=ravens10 DEMOS=1000 OUT=runs/demos)"
 	@echo "make bench        update and end-to-end throughput benchmarks"
 	@echo "make lint|format  ruff; make setup: the .venv; make clean: remove it"
 	@echo ""
@@ -126,7 +130,7 @@ help:
 	@echo "  experiment: $(sort $(experiment_vars))"
 	@echo "  compare: $(sort $(compare_vars))"
 	@echo "  study: $(sort $(study_vars));  figures: $(figures_vars);  bench: $(bench_vars);  test: $(test_vars)"
-	@echo "  oracle: $(sort $(oracle_vars))"
+	@echo "  oracle: $(sort $(oracle_vars));  demos: $(sort $(demos_vars))"
 	@echo "exit status: the run's own (2 bad input, 1 NaN stop, 130/143 interrupted) with"
 	@echo "  .venv/bin/python experiments/run.py; make reports any failure as 2 (GNU make's rule)"
 
@@ -173,6 +177,10 @@ figures: setup
 
 oracle: setup
 	$(PY) experiments/oracle.py $(call flag,TASKS,--tasks) $(call flag,EPISODES,--episodes) \
+		$(call flag,OUT,--out)
+
+demos: setup
+	$(PY) experiments/demos.py $(call flag,TASKS,--tasks) $(call flag,DEMOS,--demos) \
 		$(call flag,OUT,--out)
 
 bench: setup

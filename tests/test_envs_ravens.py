@@ -322,3 +322,23 @@ def test_make_oracle_writes_its_table_as_plain_numbers(tmp_path):
     assert row["episodes"] == 2 and row["completion"] == 1.0 and row["mean_length"] == 1.0
     assert row["mean_total_reward"] == pytest.approx(1.0) and row["cpu_s_per_episode"] > 0
     assert oracle.main(["--tasks", "mt3", "--episodes", "1", "--out", str(tmp_path)]) == 2
+
+
+def test_make_demos_keeps_completed_oracle_episodes_of_train_seeds(tmp_path):
+    """`experiments/demos.py` (`make demos`): per task an `.npz` of the kept episodes'
+    transitions (the pyramid's 6 moves each, rewards summing to 1 per episode) and
+    `demos.json` with the rejection rate, loaded as a user would."""
+    import json
+
+    import demos
+
+    argv = ["--tasks", "stack-block-pyramid", "--demos", "2", "--out", str(tmp_path)]
+    assert demos.main([*argv, "--no-progress"]) == 0
+    data = np.load(tmp_path / "stack-block-pyramid.npz")
+    assert data["obs"].shape == (12, OBS_DIM) and data["action"].shape == (12, 5)
+    assert data["episode"].tolist() == [0] * 6 + [1] * 6
+    for k in (0, 1):
+        assert data["reward"][data["episode"] == k].sum() == pytest.approx(1.0)
+    assert data["terminated"].tolist() == [False] * 5 + [True] + [False] * 5 + [True]
+    summary = json.loads((tmp_path / "demos.json").read_text())["stack-block-pyramid"]
+    assert summary == {"kept": 2, "rejected": 0, "rejection_rate": 0.0, "transitions": 12}
