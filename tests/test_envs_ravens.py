@@ -342,3 +342,39 @@ def test_make_demos_keeps_completed_oracle_episodes_of_train_seeds(tmp_path):
     assert data["terminated"].tolist() == [False] * 5 + [True] + [False] * 5 + [True]
     summary = json.loads((tmp_path / "demos.json").read_text())["stack-block-pyramid"]
     assert summary == {"kept": 2, "rejected": 0, "rejection_rate": 0.0, "transitions": 12}
+
+
+def test_sync_and_async_envs_give_the_same_observations():
+    """RAVENS.md 5, check 7: the same seed and actions, bitwise-equal observations and rewards
+    in sync and async mode (two tasks, a few oracle-free random steps)."""
+    from camrl_jax.envs import make_env
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (4, 2, 5)).astype(np.float32)
+    runs = {}
+    for strategy in ("sync", "async"):
+        env = make_env("block-insertion,stack-block-pyramid", seed=5, vector_strategy=strategy)
+        try:
+            seen = [env.reset()]
+            for a in actions:
+                result = env.step(a)
+                seen += [result.obs, result.reward[None]]
+            runs[strategy] = seen
+        finally:
+            env.close()
+    for a, b in zip(runs["sync"], runs["async"], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_hanoi_disks_slide_over_the_rods_and_rest_on_each_other():
+    """RAVENS.md 5, check 5: after the oracle's 7 moves the three disks sit on rod 2, each on
+    the one below (tops at 1, 2 and 3 cm above the stand's panel), not on the rod's tip."""
+    env = RavensEnv("towers-of-hanoi")
+    try:
+        oracle_episode(env, 3)
+        rod = env.scene.targets[2][0]
+        for k, body in enumerate(env.scene.objects):  # disk 0 the smallest, on top
+            position = env.world.pose(body)[0]
+            assert math.dist(position[:2], rod[:2]) < 0.01
+            assert position[2] == pytest.approx(0.035 - 0.01 * k, abs=0.002)
+    finally:
+        env.close()
