@@ -61,7 +61,14 @@ def mt3() -> Iterator[MetaWorldTaskEnv]:
 def test_registry_contents_and_order() -> None:
     metaworld_sets = [name for name, ts in TASK_SETS.items() if ts.suite == "metaworld"]
     assert metaworld_sets == ["mt1", "mt3", "mt10", "mt50"]
-    assert set(TASK_SETS) == {*metaworld_sets, "minigrid9", "cheetah-vel", "ant-dir", "atari10"}
+    assert set(TASK_SETS) == {
+        *metaworld_sets,
+        "minigrid9",
+        "cheetah-vel",
+        "ant-dir",
+        "atari10",
+        "ravens10",
+    }
     assert TASK_SETS["mt1"].tasks == ("reach-v3",)
     assert TASK_SETS["mt3"].tasks == ("reach-v3", "drawer-close-v3", "button-press-topdown-v3")
     # Task order must be the benchmark's train_classes order (= vector env order).

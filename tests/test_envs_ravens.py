@@ -27,6 +27,7 @@ from camrl_jax.envs.ravens.obs import FEATURES, OBS_DIM, ROWS
 from camrl_jax.envs.ravens.oracle import oracle_action
 from camrl_jax.envs.ravens.tasks import TASKS, kd_split
 from camrl_jax.envs.ravens.world import World, quaternion_yaw, yaw_quaternion
+from camrl_jax.envs.registry import RAVENS10_TASKS
 
 
 @pytest.fixture
@@ -154,6 +155,7 @@ def test_the_ten_tasks_in_the_paper_s_order():
         "manipulating-rope", "sweeping-piles",
     ]  # fmt: skip
     assert {name: task.max_steps for name, task in TASKS.items()} == MAX_STEPS
+    assert tuple(TASKS) == RAVENS10_TASKS  # the registry's list (pure data) names the same
 
 
 @pytest.mark.parametrize("name", [n for n in TASKS if n not in PARTIAL])
