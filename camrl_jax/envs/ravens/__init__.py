@@ -1,4 +1,4 @@
-"""Ravens (Zeng et al. 2020) re-created on PyBullet with ground-truth state (`RAVENS.md`):
-`world` (a scene, its bodies and the floating suction cup), `goals` (Ravens' reward, ported),
-`tasks` (each task's reset). The `ravens10` suite is being built from these parts; not yet
-registered as a task set."""
+"""Ravens (Zeng et al. 2020) re-created on PyBullet with ground-truth state (`RAVENS.md`, README
+"Ravens"): `world` (a scene, its bodies, the floating suction and spatula), `goals` (Ravens'
+reward, ported), `scene`, `bodies`, `tasks` and `piles` (the ten tasks' resets), `obs`, `env`
+(one task as a gymnasium env), `oracle`, and `suite` (the `ravens10` task set)."""
