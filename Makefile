@@ -36,7 +36,8 @@ DISTRAL_GRID ?=
 BASELINE ?=
 # make oracle: Ravens' oracle, test-seed episodes per task (experiments/oracle.py)
 EPISODES ?=
-# make demos: oracle demonstrations kept per task (experiments/demos.py)
+# make demos: oracle demonstrations kept per task (experiments/demos.py); make experiment and
+# make compare: a folder of make demos, trained on first (the imitation phase, README Ravens)
 DEMOS ?=
 # make figures: one or more run directories (seeds of one configuration)
 RUN ?=
@@ -47,7 +48,7 @@ ARGS ?=
 # would otherwise run the defaults) and one the target does not use (`make study ALGO=sac` would
 # otherwise run without it) alike. PYTHON (the interpreter that makes .venv) every target takes.
 RUN_SETTING_VARS := TASKS EPOCHS SEED OUT ENVS NET INIT PRIOR KAPPA RADIUS OMEGA_THROUGH_ADAM \
-	CURRICULUM CKPT_EVERY DEVICES OVERLAP EVAL_EPISODES FINAL_EVAL_EPISODES
+	CURRICULUM CKPT_EVERY DEVICES OVERLAP EVAL_EPISODES FINAL_EVAL_EPISODES DEMOS
 experiment_vars := $(RUN_SETTING_VARS) ALGO PRESET SEEDS RESUME ARGS
 compare_vars := $(RUN_SETTING_VARS) ALGOS PRESET SEEDS PRESETS DISTRAL_GRID BASELINE ARGS
 study_vars := STUDY TASKS EPOCHS SEEDS SEED OUT ENVS EVAL_EPISODES FINAL_EVAL_EPISODES ARGS
@@ -90,7 +91,7 @@ RUN_SETTINGS = $(call flag,TASKS,--tasks) $(call flag,EPOCHS,--epochs) $(call fl
 	$(call flag,EVAL_EPISODES,--eval-episodes) \
 	$(call flag,FINAL_EVAL_EPISODES,--final-eval-episodes) $(call flag,SEED,--seed) \
 	$(call flag,CKPT_EVERY,--ckpt-every) $(call flag,DEVICES,--devices) \
-	$(call bool_flag,OVERLAP,--overlap,--no-overlap)
+	$(call bool_flag,OVERLAP,--overlap,--no-overlap) $(call flag,DEMOS,--demos)
 EXPERIMENT_ARGS = $(RUN_SETTINGS) $(call flag,ALGO,--algo) $(call flag,PRESET,--preset) \
 	$(call flag,SEEDS,--seeds) $(call bool_flag,RESUME,--resume) $(ARGS)
 COMPARE_ARGS = $(RUN_SETTINGS) --algos $(ALGOS) $(call flag,PRESET,--preset) \
@@ -121,6 +122,7 @@ help:
 	@echo "  CKPT_EVERY=(0; checkpoint every n epochs. 0 = at the first epoch end 10 min after the last)"
 	@echo "  RESUME=(0; 1 takes the newest resumable run)  OVERLAP=(1)  NET=(paper; or metaworld)"
 	@echo "  INIT=(shared; every task's networks from one draw, or independent)"
+	@echo "  DEMOS=(''; experiment, compare: a folder of make demos, imitated first. demos: how many)"
 	@echo "  STUDY=(fix; the study make study runs, or transfer)"
 	@echo "  DEVICES=(0; the most devices that divide T. On CPU 1 for the shared-network ALGOs)"
 	@echo "  EVAL_EPISODES=(10)  FINAL_EVAL_EPISODES=(50)  ALGOS=(camrl,sac)  PRESETS=('')"

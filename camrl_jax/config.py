@@ -173,7 +173,13 @@ class TrainConfig:
     init: str = "shared"
     epochs: int = 150  # each epoch = `steps_per_epoch` env steps per task
     steps_per_epoch: int = 500  # K; one Meta-World episode
-    prefill: int = 5000  # random-action steps per task before the first epoch
+    prefill: int = 5000  # random-action steps per task before the first epoch (not with demos)
+    # imitation phase (`camrl_jax.imitation`): a folder of `make demos` ('' = none); its
+    # demonstrations fill the replay buffer instead of the random prefill, then
+    # `imitation_steps` Adam steps of behaviour cloning at `imitation_lr` train each actor
+    demos: str = ""
+    imitation_steps: int = 2000
+    imitation_lr: float = 1e-3
     updates_per_step: int = 1  # gradient updates per env step per task (update-to-data ratio)
     update_every: int = 50  # env steps between two jitted update calls (G = this * UTD)
     replay_capacity: int = 0  # transitions per task; 0 = auto (see `replay_capacity_for`)
@@ -241,6 +247,18 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             raise ConfigError(f"invalid {name}={getattr(cfg, name)!r}; it must be an integer")
     for name in ("prefill", "replay_capacity", "seed", "ckpt_every"):
         _positive(name, getattr(cfg, name), allow_zero=True)
+    if not isinstance(cfg.demos, str):
+        raise ConfigError(f"invalid demos={cfg.demos!r}; it must be a folder of `make demos`")
+    if cfg.demos and cfg.algo == "ac":
+        raise ConfigError(
+            "demos: the imitation phase is for the replay algorithms (its demonstrations fill "
+            "the replay buffer); ALGO=ac has none"
+        )
+    if not isinstance(cfg.imitation_steps, int) or cfg.imitation_steps < 1:
+        raise ConfigError(
+            f"invalid imitation_steps={cfg.imitation_steps!r}; it must be a positive integer"
+        )
+    _positive("imitation_lr", cfg.imitation_lr)
     for name in ("eval_episodes", "final_eval_episodes"):  # a run must measure something
         if not isinstance(getattr(cfg, name), int) or getattr(cfg, name) < 1:
             raise ConfigError(

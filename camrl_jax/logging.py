@@ -42,14 +42,14 @@ PROVENANCE_PACKAGES = (
 # README "What a run writes" documents every key (`tests/test_run_outputs.py` compares the two).
 SCALAR_KEYS = (
     "epoch", "env_steps", "wall_time", "env_steps_per_s", "eval_episodes", "eval_time", "i_mul",
-    "mutual_eval_steps", "worker_restarts",
+    "mutual_eval_steps", "worker_restarts", "imitation_steps",
 )  # fmt: skip
 """Numbers: the tag `<key>`."""
 PER_TASK_KEYS = (
     "train_return", "train_success", "eval_return", "eval_success", "critic_loss", "q_mean",
     "actor_loss", "alpha_loss", "alpha", "entropy", "regulariser", "omega_grad_ratio",
     "omega_pull_ratio", "actor_sq_norm", "actor_dead_units", "value_mean", "advantage_mean",
-    "distill_loss", "kl_to_pi0",
+    "distill_loss", "kl_to_pi0", "demo_transitions", "imitation_loss_before", "imitation_loss",
 )  # fmt: skip
 """Lists `[T]` in task order: the tags `<key>/<task>`."""
 I_MUL_TERMS = ("term_i", "term_ii", "term_iii")

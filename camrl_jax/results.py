@@ -46,8 +46,9 @@ def write_results(run_dir: Path, task_names, record: dict, steps_per_epoch=None)
         for name, r, s in zip(task_names, returns, success):
             writer.writerow([name, f"{r:.4f}", f"{s:.4f}"])
         writer.writerow(["mean", f"{np.mean(returns):.4f}", f"{np.mean(success):.4f}"])
+    after = "the imitation phase" if record["epoch"] < 0 else f"epoch {record['epoch'] + 1}"
     lines = [
-        f"# Results after epoch {record['epoch'] + 1} ({_budget(record, steps_per_epoch)})",
+        f"# Results after {after} ({_budget(record, steps_per_epoch)})",
         "",
         f"Deterministic-policy evaluation, {_episodes(record.get('eval_episodes'))} per task "
         "(a success rate is the fraction of them that succeeded); one run, one seed.",

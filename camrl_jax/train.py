@@ -29,6 +29,7 @@ from camrl_jax.checkpoint import Checkpointer, abstract, check_compatible
 from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, TrainConfig, validate
 from camrl_jax.envs import TASK_SETS, TaskEnv, get_task_set
 from camrl_jax.errors import NonFiniteError  # re-exported: `from camrl_jax.train import`
+from camrl_jax.imitation import check_demos, load_demos
 from camrl_jax.interrupt import RunInterrupted, StopRequest
 from camrl_jax.logging import provenance, record_start
 from camrl_jax.loop.context import RunContext, suite_of
@@ -76,10 +77,16 @@ class Trainer:
         try:
             check_prior(cfg, ctx.task_names)  # before the networks are built
             learner = make_learner(cfg, ctx.env, ctx.num_tasks)
+            # the demonstrations of the imitation phase (a resumed run has done it)
+            self.demos = None
+            if cfg.demos and replay_capacity is None:
+                env = ctx.env
+                self.demos = load_demos(cfg.demos, ctx.task_names, env.obs_dim, env.act_dim)
             if row.learner == "rollout":
                 self.learner = RolloutLearner(ctx, learner)
             else:
-                self.learner = ReplayLearner(ctx, learner, replay_capacity)
+                most = max(len(d.reward) for d in self.demos) if self.demos else None
+                self.learner = ReplayLearner(ctx, learner, replay_capacity, first_fill=most)
             on_device = row.learner == "replay" and cfg.on_device and hasattr(ctx.env, "device_env")
             self.loop = (DeviceEnvLoop if on_device else HostEnvLoop)(ctx, self.learner)
             if row.schedule == "camrl":
@@ -112,6 +119,17 @@ class Trainer:
         section 2); on-policy learners have nothing to prefill."""
         if self.learner.kind == "replay":
             self.loop.prefill()
+
+    def imitation_phase(self) -> dict:
+        """The imitation phase (`camrl_jax.imitation`, instead of `prefill`) and the evaluation
+        of its policies: the record of epoch -1 (without timing)."""
+        cfg = self.cfg
+        record = {"epoch": -1, "mode": "imitation", **self.learner.imitate(self.demos)}
+        began = time.perf_counter()
+        record["eval_return"], record["eval_success"] = self.evaluate(cfg.eval_episodes)
+        record["eval_episodes"] = cfg.eval_episodes
+        record["eval_time"] = time.perf_counter() - began
+        return record
 
     def train_epoch(self, epoch: int = 0) -> dict:
         """One epoch of the schedule: its record (without counters, evaluation, timing)."""
@@ -155,7 +173,11 @@ class Trainer:
         ctx.progress = progress = _progress(cfg, ctx.num_tasks, ctx.epoch, recorder.main)
         start, last_save = time.perf_counter() - ctx.wall_time, time.perf_counter()
         try:
-            if not resumed:
+            if not resumed and self.demos is not None:
+                record = self.imitation_phase()
+                elapsed = time.perf_counter() - start
+                recorder.record_epoch({**record, "env_steps": ctx.env_steps, "wall_time": elapsed})
+            elif not resumed:
                 self.prefill()
             for epoch in range(ctx.epoch, cfg.epochs):
                 record = {"epoch": epoch, **self.train_epoch(epoch), **ctx.env.epoch_metrics()}
@@ -283,6 +305,8 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
         check_devices_divide(cfg.devices, len(get_task_set(cfg.tasks).tasks), cfg.tasks)
         check_prior(cfg, get_task_set(cfg.tasks).tasks)
     capacity = saved_replay_capacity(cfg, run_dir) if has_checkpoint(run_dir) else None
+    if cfg.demos and capacity is None and env is None:  # (a resumed run has imitated)
+        check_demos(cfg.demos, get_task_set(cfg.tasks).tasks)
     if distributed.is_main():
         claim_run_dir(run_dir)
     # One process stops on a signal at an epoch's end; several would have to agree first.
@@ -313,6 +337,8 @@ def check_multi_process(cfg: TrainConfig) -> None:
             f"the suites {', '.join(MULTI_PROCESS_SUITES)}; got algo {cfg.algo!r} on "
             f"{cfg.tasks!r} (run it in one process)"
         )
+    if cfg.demos:
+        raise ConfigError("the imitation phase (demos) runs in one process; run it in one")
 
 
 def saved_replay_capacity(cfg: TrainConfig, run_dir: Path) -> int:

@@ -346,6 +346,27 @@ def test_make_demos_keeps_completed_oracle_episodes_of_train_seeds(tmp_path):
     assert summary == {"kept": 2, "rejected": 0, "rejection_rate": 0.0, "transitions": 12}
 
 
+def test_a_run_reads_make_demos_and_refuses_a_missing_demos_folder_in_one_line(tmp_path, capsys):
+    """What `make demos` writes is what the imitation phase reads (block-insertion: one move
+    per episode, terminal); `make experiment DEMOS=<no such folder>` stops before any
+    environment is built with one line that names the folder and how to write it."""
+    import demos
+    import run
+
+    from camrl_jax.imitation import load_demos
+
+    argv = ["--tasks", "block-insertion", "--demos", "2", "--out", str(tmp_path / "d")]
+    assert demos.main([*argv, "--no-progress"]) == 0
+    (loaded,) = load_demos(str(tmp_path / "d"), ["block-insertion"], OBS_DIM, 5)
+    assert loaded.obs.shape == (2, OBS_DIM) and loaded.terminal.tolist() == [1.0, 1.0]
+    capsys.readouterr()
+    missing = str(tmp_path / "nowhere")
+    out = str(tmp_path / "run")
+    assert run.main(["--tasks", "block-insertion", "--demos", missing, "--out", out]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "nowhere' does not exist; `make demos" in line
+
+
 def test_sync_and_async_envs_give_the_same_observations():
     """RAVENS.md 5, check 7: the same seed and actions, bitwise-equal observations and rewards
     in sync and async mode (two tasks, a few oracle-free random steps)."""

@@ -134,6 +134,28 @@ def test_resumed_camrl_run_equals_the_uninterrupted_one(tmp_path, monkeypatch):
     assert_bitwise_equal(*final_arrays((whole, parts), cfg))
 
 
+def test_run_resumed_after_its_imitation_phase_equals_the_uninterrupted_one(tmp_path, monkeypatch):
+    """A run with demonstrations killed after epoch 0 resumes without imitating again (its
+    record of epoch -1 kept once, the demonstrations in the restored buffer) and ends like the
+    uninterrupted run, record for record and bit for bit; the demonstrations folder is not
+    read again."""
+    from test_imitation import write_demos
+
+    demos = tmp_path / "demos"
+    write_demos(demos, FakeTaskEnv().task_names)
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    settings = dict(epochs=2, demos=str(demos), imitation_steps=5)
+    train(config(whole, **settings), fake_env())
+    train_killed_after(config(parts, **settings), 1, monkeypatch)
+    for f in demos.iterdir():
+        f.unlink()
+    train(config(parts, **settings), fake_env())
+    assert [r["epoch"] for r in records(parts)] == [-1, 0, 1]
+    assert records(parts) == records(whole)
+    like = config(whole, epochs=2)  # the same arrays (replay_capacity 64); no folder to read
+    assert_bitwise_equal(*final_arrays((whole, parts), like))
+
+
 MINIGRID = "MiniGrid-LavaGapS7-v0,MiniGrid-DistShift2-v0"  # short evaluation episodes
 ONE_LAYER = dataclasses.replace(TINY_SAC, hidden=(16,))  # fewer new programs to compile
 

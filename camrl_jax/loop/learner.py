@@ -25,7 +25,8 @@ from camrl_jax import distributed
 from camrl_jax import replay as rb
 from camrl_jax.agent import Agent
 from camrl_jax.baselines.ac import AC, Rollout
-from camrl_jax.config import replay_capacity_for
+from camrl_jax.config import ConfigError, replay_capacity_for
+from camrl_jax.imitation import IMITATION_STREAM, make_imitation
 from camrl_jax.loop.context import RunContext
 from camrl_jax.sharding import acting_device, create_sharded
 
@@ -91,15 +92,24 @@ class ReplayLearner:
 
     kind = "replay"
 
-    def __init__(self, ctx: RunContext, agent: Agent, replay_capacity: int | None = None):
-        """`replay_capacity` overrides the config's (a resumed run keeps its checkpoint's)."""
+    def __init__(
+        self,
+        ctx: RunContext,
+        agent: Agent,
+        replay_capacity: int | None = None,
+        first_fill: int | None = None,
+    ):
+        """`replay_capacity` overrides the config's (a resumed run keeps its checkpoint's);
+        `first_fill` replaces `cfg.prefill` in the automatic one (the most demonstration
+        transitions of a task, with `cfg.demos`)."""
         cfg, env = ctx.cfg, ctx.env
         self.ctx, self.agent = ctx, agent
         self.state = init_state(ctx, agent)
         num_tasks, obs_dim, act_dim = ctx.num_tasks, env.obs_dim, env.act_dim
         buffer = dict(discrete=env.discrete, obs_dtype=env.obs_dtype)
         per_transition = rb.bytes_per_transition(obs_dim, act_dim, **buffer)
-        self.capacity = replay_capacity or replay_capacity_for(cfg, num_tasks, per_transition)
+        sized = cfg if first_fill is None else cfg.replace(prefill=first_fill)
+        self.capacity = replay_capacity or replay_capacity_for(sized, num_tasks, per_transition)
         self.replay = create_sharded(
             lambda: rb.init_replay(num_tasks, self.capacity, obs_dim, act_dim, **buffer),
             ctx.mesh,
@@ -132,6 +142,36 @@ class ReplayLearner:
     def insert(self, transitions: rb.Transition) -> None:
         """Insert this process's host rows `[T_local, n, ...]` into the buffer."""
         self.replay = self._insert(self.replay, self.ctx.to_mesh(transitions))
+
+    def imitate(self, demos: list[rb.Transition]) -> dict:
+        """The imitation phase (`camrl_jax.imitation`): task t's demonstrations `demos[t]` into
+        its buffer, then behaviour cloning of the actors. Returns `demo_transitions`,
+        `imitation_loss_before` and `imitation_loss` (each `[T]`) and `imitation_steps`."""
+        ctx, cfg = self.ctx, self.ctx.cfg
+        short = [(n, len(d.reward)) for n, d in zip(ctx.task_names, demos)]
+        short = [(n, k) for n, k in short if k > self.capacity]
+        if short:
+            raise ConfigError(
+                f"the replay buffer holds {self.capacity} transitions per task, fewer than the "
+                f"{short[0][1]} demonstration transitions of {short[0][0]}: raise replay_capacity"
+            )
+        insert = jax.jit(rb.insert_task, donate_argnums=0)
+        for t, transitions in enumerate(demos):
+            self.replay = insert(self.replay, np.int32(t), transitions)
+        imitate = jax.jit(
+            make_imitation(self.agent, cfg.sac.batch_size, cfg.imitation_steps, cfg.imitation_lr)
+        )
+        key = jax.random.fold_in(ctx.update_key, IMITATION_STREAM)
+        self.state, before, after = imitate(self.state, self.replay, key)
+        before, after = distributed.fetch((before, after))
+        ctx.check_finite({"imitation_loss": after})
+        self.policies.set_acting(self.state)
+        return {
+            "demo_transitions": [len(d.reward) for d in demos],
+            "imitation_steps": cfg.imitation_steps,
+            "imitation_loss_before": np.asarray(before),
+            "imitation_loss": np.asarray(after),
+        }
 
     def train_chunk(self, loop) -> dict | None:
         """`update_every` env steps per task (`loop.collect`), one insert, then one jitted call
