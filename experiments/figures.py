@@ -84,9 +84,14 @@ LABELS = {
 }
 
 
+def run_suite(run: Run) -> str | None:
+    """The suite of the run's tasks."""
+    return suite_of_tasks(str(run.config.get("config", {}).get("tasks", "")))
+
+
 def has_success(run: Run) -> bool:
-    """Whether the run's suite sets a success flag (Meta-World, MiniGrid)."""
-    return suite_of_tasks(str(run.config.get("config", {}).get("tasks", ""))) in SUCCESS_SUITES
+    """Whether the run's suite sets a success flag (Meta-World, MiniGrid, Ravens)."""
+    return run_suite(run) in SUCCESS_SUITES
 
 
 def _stack(runs: list[Run], key: str, x: str):
@@ -320,7 +325,7 @@ def comparison_figures(
         title(fig, shown, every_run, seeds)
         save(fig, paths["comparison_curves"])
     finals = {column: load_runs(paths_) for column, paths_ in dirs.items()}
-    score = score_metric("metaworld" if has_success(first) else None)
+    score = score_metric(run_suite(first))
     scores = {c: getattr(r, score) for c, r in finals.items()}
     estimates = interval_estimates(scores, gap=score == "success", reps=reps)
     names = list(next(iter(estimates.values())))

@@ -6,11 +6,12 @@ A compare directory holds run directories `<out>/<algo>/seed<s>/` and
 `<out>/camrl-<preset>/seed<s>/`; each run counts with its final evaluation (`final_eval`).
 `algorithm_table` writes `<out>/compare.*` (algorithms as columns), `ablation_table` writes
 `<out>/ablation.*` (presets as columns). Each has the per-task mean return with the standard
-error over seeds and the mean over tasks, for suites with a success flag (Meta-World, MiniGrid)
-the same of the success rate, and then the rliable aggregates of the `runs x tasks` score
-matrix (SPEC section 12; `camrl_jax.aggregate`): IQM, mean, median and optimality gap with 95%
-stratified-bootstrap CIs and, against a baseline, the probability of improvement and the paired
-per-seed differences. Files: `<stem>.md` (all of it), `<stem>.csv` (the per-task tables),
+error over seeds and the mean over tasks, for suites with a success flag (Meta-World, MiniGrid,
+Ravens) the same of the success rate, and then the rliable aggregates of the `runs x tasks` score
+matrix (the success rate; Ravens: the return, its mean total reward; SPEC section 12;
+`camrl_jax.aggregate`): IQM, mean, median and optimality gap with 95% stratified-bootstrap CIs
+and, against a baseline, the probability of improvement and the paired per-seed differences.
+Files: `<stem>.md` (all of it), `<stem>.csv` (the per-task tables),
 `<stem>.tex`, `<stem>-aggregates.csv` and the score matrices `<stem>-scores.json` / `.csv`.
 Every caption states the budget, the seeds and the evaluation episodes; the Markdown and the
 JSON record the command, commit and date that made them. The command line rebuilds both from
@@ -62,8 +63,11 @@ from camrl_jax.table import (
     text_table_markdown,
 )
 
-SUCCESS_SUITES = ("metaworld", "minigrid")
+SUCCESS_SUITES = ("metaworld", "minigrid", "ravens")
 """Suites whose success rate means something (the others report 0)."""
+RETURN_SCORED_SUITES = ("ravens",)
+"""Suites whose aggregates score the return although they have a success rate: Ravens' return
+is the episode's total reward in [0, 1], what Ravens and the paper report as "success (%)"."""
 
 ABLATION_PREFIX = "camrl-"
 """A preset's runs live in `<out>/camrl-<preset>/seed<s>/`."""
@@ -153,8 +157,10 @@ def suite_of(task_names) -> str | None:
 
 
 def score_metric(suite: str | None) -> str:
-    """The score of the aggregates: the success rate where the suite has one, else the return."""
-    return "success" if suite in SUCCESS_SUITES else "return"
+    """The score of the aggregates: the success rate where the suite has one (except
+    `RETURN_SCORED_SUITES`), else the return."""
+    scored_by_success = suite in SUCCESS_SUITES and suite not in RETURN_SCORED_SUITES
+    return "success" if scored_by_success else "return"
 
 
 def build_tables(task_names, results: dict, suite: str | None = None, note: str = "") -> list:

@@ -178,6 +178,7 @@ def runs_of(names, returns, success, seeds=(0, 1)) -> tables.Runs:
 
 
 def test_success_rows_only_for_suites_with_a_success_flag(tmp_path):
+    """Success tables for Meta-World, MiniGrid and Ravens; Ravens' aggregates score the return."""
     names = list(TASK_SETS["cheetah-vel"].tasks)[:2]
     runs = {"sac": runs_of(names, np.ones((2, 2)), np.zeros((2, 2)))}
     text = tables.algorithm_table(tmp_path, runs, reps=50)  # suite inferred: brax
@@ -186,6 +187,11 @@ def test_success_rows_only_for_suites_with_a_success_flag(tmp_path):
     grid = list(TASK_SETS["minigrid9"].tasks)[:2]
     runs = {"sac": runs_of(grid, np.ones((2, 2)), np.zeros((2, 2)))}
     assert "## Aggregates (success)" in tables.algorithm_table(tmp_path, runs, reps=50)
+    # Ravens: both tables, the aggregates of its return (the mean total reward, in [0, 1])
+    ravens = list(TASK_SETS["ravens10"].tasks)[:2]
+    runs = {"sac": runs_of(ravens, np.full((2, 2), 0.5), np.zeros((2, 2)))}
+    text = tables.algorithm_table(tmp_path, runs, reps=50)
+    assert "success rate" in text and "## Aggregates (return)" in text
     runs = {"sac": runs_of(["a", "b"], np.ones((2, 2)), np.zeros((2, 2)))}
     assert "success rate" in tables.algorithm_table(tmp_path, runs, "metaworld", reps=50)
     assert "success rate" not in tables.algorithm_table(tmp_path, runs, reps=50)
