@@ -76,8 +76,7 @@ def task_demos(task: str, demos: int, progress: bool = True) -> tuple[dict, dict
 
 def main(argv=None) -> int:
     import numpy as np
-
-    from camrl_jax.envs.registry import UnknownTaskSetError, get_task_set
+    from oracle import ravens_tasks
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="ravens10", help="ravens10, or a list of its tasks")
@@ -86,17 +85,14 @@ def main(argv=None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = parser.parse_args(argv)
     try:
-        task_set = get_task_set(args.tasks)
-    except UnknownTaskSetError as e:
+        tasks = ravens_tasks(args.tasks, args.demos, "--demos")
+    except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    if task_set.suite != "ravens" or args.demos < 1:
-        print("error: --tasks must be ravens10 or its tasks, --demos >= 1", file=sys.stderr)
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     summaries = {}
-    for task in task_set.tasks:
+    for task in tasks:
         arrays, summaries[task] = task_demos(task, args.demos, not args.no_progress)
         np.savez_compressed(out / f"{task}.npz", **arrays)
         s = summaries[task]

@@ -54,23 +54,32 @@ def oracle_table(tasks, episodes: int) -> dict:
     return table
 
 
-def main(argv=None) -> int:
+def ravens_tasks(name: str, count: int, count_flag: str) -> tuple[str, ...]:
+    """The tasks of `name` (ravens10 or a list of its tasks), checked with a count option of
+    theirs (`count_flag`, at least 1); ValueError in one line otherwise."""
     from camrl_jax.envs.registry import UnknownTaskSetError, get_task_set
 
+    try:
+        task_set = get_task_set(name)
+    except UnknownTaskSetError as e:
+        raise ValueError(str(e)) from None
+    if task_set.suite != "ravens" or count < 1:
+        raise ValueError(f"--tasks must be ravens10 or its tasks, {count_flag} >= 1")
+    return task_set.tasks
+
+
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", default="ravens10", help="ravens10, or a list of its tasks")
     parser.add_argument("--episodes", type=int, default=100, help="test-seed episodes per task")
     parser.add_argument("--out", default="runs/oracle", help="folder of oracle.json")
     args = parser.parse_args(argv)
     try:
-        task_set = get_task_set(args.tasks)
-    except UnknownTaskSetError as e:
+        tasks = ravens_tasks(args.tasks, args.episodes, "--episodes")
+    except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if task_set.suite != "ravens" or args.episodes < 1:
-        print("error: --tasks must be ravens10 or its tasks, --episodes >= 1", file=sys.stderr)
-        return 2
-    table = oracle_table(task_set.tasks, args.episodes)
+    table = oracle_table(tasks, args.episodes)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "oracle.json").write_text(json.dumps(table, indent=1) + "\n", encoding="utf-8")
