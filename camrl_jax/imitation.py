@@ -95,6 +95,17 @@ def load_demos(folder: str, task_names, obs_dim: int, act_dim: int) -> list[rb.T
     return demos
 
 
+def check_capacity(demos: list[rb.Transition], task_names, capacity: int) -> None:
+    """ConfigError unless a replay buffer of `capacity` transitions per task holds every task's
+    demonstrations."""
+    for task, d in zip(task_names, demos):
+        if len(d.reward) > capacity:
+            raise ConfigError(
+                f"the replay buffer holds {capacity} transitions per task, fewer than the "
+                f"{len(d.reward)} demonstration transitions of {task}: raise replay_capacity"
+            )
+
+
 def split_floats(tree):
     """`(floats, rebuild)`: the floating-point leaves of `tree` and `rebuild(floats) -> tree`
     with them put back (the other leaves, such as an action mask, kept)."""

@@ -29,7 +29,7 @@ from camrl_jax.checkpoint import Checkpointer, abstract, check_compatible
 from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, TrainConfig, validate
 from camrl_jax.envs import TASK_SETS, TaskEnv, get_task_set
 from camrl_jax.errors import NonFiniteError  # re-exported: `from camrl_jax.train import`
-from camrl_jax.imitation import check_demos, load_demos
+from camrl_jax.imitation import check_capacity, check_demos, load_demos
 from camrl_jax.interrupt import RunInterrupted, StopRequest
 from camrl_jax.logging import provenance, record_start
 from camrl_jax.loop.context import RunContext, suite_of
@@ -87,6 +87,8 @@ class Trainer:
             else:
                 most = max(len(d.reward) for d in self.demos) if self.demos else None
                 self.learner = ReplayLearner(ctx, learner, replay_capacity, first_fill=most)
+                if self.demos:
+                    check_capacity(self.demos, ctx.task_names, self.learner.capacity)
             on_device = row.learner == "replay" and cfg.on_device and hasattr(ctx.env, "device_env")
             self.loop = (DeviceEnvLoop if on_device else HostEnvLoop)(ctx, self.learner)
             if row.schedule == "camrl":

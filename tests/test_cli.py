@@ -272,6 +272,8 @@ def test_make_maps_booleans_and_forwards_args():
     kappa = make_dry_run("KAPPA=0.5", "NET=metaworld", "OMEGA_THROUGH_ADAM=1").stdout
     assert "--camrl.kappa 0.5" in kappa and "--net metaworld" in kappa
     assert "--camrl.omega-through-adam" in kappa
+    # DEMOS: make experiment's folder of demonstrations
+    assert make_dry_run("DEMOS=runs/demos").stdout.rstrip().endswith("--demos runs/demos")
 
 
 def test_a_missing_optional_dependency_is_one_line_with_exit_code_2(capsys, tmp_path):

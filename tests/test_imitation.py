@@ -180,3 +180,11 @@ def test_a_run_with_demos_records_the_imitation_phase_instead_of_a_prefill(tmp_p
     assert (run_dir / "results.md").read_text().startswith("# Results after epoch 2 (16 env")
     assert config["config"]["demos"] == str(tmp_path / "demos")
     assert config["replay_capacity_per_task"] == 12 + cfg.epochs * cfg.steps_per_epoch
+
+
+def test_a_replay_capacity_below_the_demonstrations_is_refused(tmp_path):
+    env = FakeTaskEnv()
+    write_demos(tmp_path / "demos", env.task_names)
+    cfg = tiny_train_config(out=str(tmp_path / "run"), demos=str(tmp_path / "demos"))
+    with pytest.raises(ConfigError, match="fewer than the 12 demonstration transitions of fake-2"):
+        train(cfg.replace(replay_capacity=10), env)

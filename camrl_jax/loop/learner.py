@@ -25,7 +25,7 @@ from camrl_jax import distributed
 from camrl_jax import replay as rb
 from camrl_jax.agent import Agent
 from camrl_jax.baselines.ac import AC, Rollout
-from camrl_jax.config import ConfigError, replay_capacity_for
+from camrl_jax.config import replay_capacity_for
 from camrl_jax.imitation import IMITATION_STREAM, make_imitation
 from camrl_jax.loop.context import RunContext
 from camrl_jax.sharding import acting_device, create_sharded
@@ -148,13 +148,6 @@ class ReplayLearner:
         its buffer, then behaviour cloning of the actors. Returns `demo_transitions`,
         `imitation_loss_before` and `imitation_loss` (each `[T]`) and `imitation_steps`."""
         ctx, cfg = self.ctx, self.ctx.cfg
-        short = [(n, len(d.reward)) for n, d in zip(ctx.task_names, demos)]
-        short = [(n, k) for n, k in short if k > self.capacity]
-        if short:
-            raise ConfigError(
-                f"the replay buffer holds {self.capacity} transitions per task, fewer than the "
-                f"{short[0][1]} demonstration transitions of {short[0][0]}: raise replay_capacity"
-            )
         insert = jax.jit(rb.insert_task, donate_argnums=0)
         for t, transitions in enumerate(demos):
             self.replay = insert(self.replay, np.int32(t), transitions)
