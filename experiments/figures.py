@@ -65,7 +65,7 @@ from plots import (
     x_values,
 )
 from rliable import plot_utils
-from tables import SUCCESS_SUITES, load_runs, score_metric
+from tables import load_runs
 
 from camrl_jax.aggregate import (
     BOOTSTRAP_REPS,
@@ -74,7 +74,7 @@ from camrl_jax.aggregate import (
     mean_se,
     performance_profiles,
 )
-from camrl_jax.envs.registry import suite_of_tasks
+from camrl_jax.envs.registry import SUCCESS_SUITES, score_metric
 
 LABELS = {
     "eval_success": "evaluation success rate",
@@ -84,14 +84,9 @@ LABELS = {
 }
 
 
-def run_suite(run: Run) -> str | None:
-    """The suite of the run's tasks."""
-    return suite_of_tasks(str(run.config.get("config", {}).get("tasks", "")))
-
-
 def has_success(run: Run) -> bool:
     """Whether the run's suite sets a success flag (Meta-World, MiniGrid, Ravens)."""
-    return run_suite(run) in SUCCESS_SUITES
+    return run.suite in SUCCESS_SUITES
 
 
 def _stack(runs: list[Run], key: str, x: str):
@@ -325,7 +320,7 @@ def comparison_figures(
         title(fig, shown, every_run, seeds)
         save(fig, paths["comparison_curves"])
     finals = {column: load_runs(paths_) for column, paths_ in dirs.items()}
-    score = score_metric(run_suite(first))
+    score = score_metric(first.suite)
     scores = {c: getattr(r, score) for c, r in finals.items()}
     estimates = interval_estimates(scores, gap=score == "success", reps=reps)
     names = list(next(iter(estimates.values())))

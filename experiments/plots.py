@@ -42,6 +42,13 @@ class Run(NamedTuple):
     def is_camrl(self) -> bool:
         return any("transfer" in r for r in self.records)
 
+    @property
+    def suite(self) -> str | None:
+        """The suite of the run's tasks (None: not a registered one)."""
+        from camrl_jax.envs.registry import suite_of_tasks
+
+        return suite_of_tasks(str(self.config.get("config", {}).get("tasks", "")))
+
 
 def load_run(run_dir: Path | Run) -> Run:
     """`config.json` and `metrics.jsonl` of a run directory (a cut-off last line is dropped)."""

@@ -57,12 +57,12 @@ from tables import (
     TableError,
     load_runs,
     rebuild_from_json,
-    score_metric,
     suite_of,
     write_tables,
 )
 
 from camrl_jax.aggregate import BOOTSTRAP_REPS, paired_difference
+from camrl_jax.envs.registry import score_metric
 
 
 class Arm(NamedTuple):

@@ -52,7 +52,7 @@ from camrl_jax.aggregate import (
     mean_se,
     summarize_over_tasks,
 )
-from camrl_jax.envs.registry import TASK_SETS, suite_of_tasks
+from camrl_jax.envs.registry import SUCCESS_SUITES, TASK_SETS, score_metric, suite_of_tasks
 from camrl_jax.table import (
     Table,
     comparison_caption,
@@ -62,12 +62,6 @@ from camrl_jax.table import (
     text_table_latex,
     text_table_markdown,
 )
-
-SUCCESS_SUITES = ("metaworld", "minigrid", "ravens")
-"""Suites whose success rate means something (the others report 0)."""
-RETURN_SCORED_SUITES = ("ravens",)
-"""Suites whose aggregates score the return although they have a success rate: Ravens' return
-is the episode's total reward in [0, 1], what Ravens and the paper report as "success (%)"."""
 
 ABLATION_PREFIX = "camrl-"
 """A preset's runs live in `<out>/camrl-<preset>/seed<s>/`."""
@@ -154,13 +148,6 @@ def suite_of(task_names) -> str | None:
     """The suite of the registered task set holding all of `task_names`, or None."""
     names = set(task_names)
     return next((ts.suite for ts in TASK_SETS.values() if names <= set(ts.tasks)), None)
-
-
-def score_metric(suite: str | None) -> str:
-    """The score of the aggregates: the success rate where the suite has one (except
-    `RETURN_SCORED_SUITES`), else the return."""
-    scored_by_success = suite in SUCCESS_SUITES and suite not in RETURN_SCORED_SUITES
-    return "success" if scored_by_success else "return"
 
 
 def build_tables(task_names, results: dict, suite: str | None = None, note: str = "") -> list:

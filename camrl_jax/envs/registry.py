@@ -182,6 +182,20 @@ def get_task_set(name: str) -> TaskSet:
     return TaskSet(*_listed_tasks(name))
 
 
+SUCCESS_SUITES = ("metaworld", "minigrid", "ravens")
+"""Suites whose success rate means something (the others report 0)."""
+RETURN_SCORED_SUITES = ("ravens",)
+"""Suites whose aggregates score the return although they have a success rate: Ravens' return
+is the episode's total reward in [0, 1], what Ravens and the paper report as "success (%)"."""
+
+
+def score_metric(suite: str | None) -> str:
+    """The score of a table's aggregates: the success rate where the suite has one (except
+    `RETURN_SCORED_SUITES`), else the return."""
+    scored_by_success = suite in SUCCESS_SUITES and suite not in RETURN_SCORED_SUITES
+    return "success" if scored_by_success else "return"
+
+
 def suite_of_tasks(name) -> str | None:
     """The suite of task set (or task list) `name`, None if it is not one."""
     try:
