@@ -14,7 +14,7 @@ import pytest
 from conftest import task
 from test_shared_sac import np_mlp
 
-from camrl_jax.baselines.ac import Rollout, ValueNetwork, make_ac, n_step_targets, stack_steps
+from camrl_jax.baselines.ac import Rollout, ValueNetwork, make_ac, n_step_targets
 from camrl_jax.config import ACConfig, SACConfig
 from camrl_jax.nets import make_networks
 
@@ -273,12 +273,6 @@ def test_common_and_independent_initialisation():
         np.testing.assert_array_equal(leaf[0], leaf[2])
     kernel = indep.critic_params["params"]["MLP_0"]["Dense_0"]["kernel"]
     assert not np.allclose(kernel[0], kernel[1])
-
-
-def test_stack_steps_puts_time_on_the_second_axis():
-    rollout = random_rollout(0, discrete=False)
-    steps = [jax.tree.map(lambda x, k=k: x[:, k], rollout) for k in range(N)]
-    chex.assert_trees_all_equal(stack_steps(steps), rollout)
 
 
 # --- acting ------------------------------------------------------------------------------------

@@ -15,7 +15,8 @@ from camrl_jax.camrl.objective import (
     OmegaInputs,
     objective,
     objective_terms,
-    omega,
+    omega_loss_scale,
+    omega_penalty,
     omega_policy_penalty,
     position_inputs,
     select_task,
@@ -95,6 +96,12 @@ def test_selection_takes_the_argmin_and_ties_go_to_the_lowest_index():
     inp = inp._replace(untrained=jnp.array([True, False, True]))
     task, values = select_task(inp, ObjectiveConfig())
     assert int(task) == 2 and values[1] == jnp.inf
+
+
+def omega(w_t, policy_loss, inp: OmegaInputs, mu1: float):
+    """`Omega_t(w_t)` of SPEC section 6 (Eq. 3 plus Eq. 15's basis term) from the two parts the
+    training uses apart: the weight of `L(w_t)` that goes through Adam, and the penalty."""
+    return omega_loss_scale(inp, mu1) * policy_loss + omega_penalty(w_t, inp)
 
 
 def omega_inputs(task=1):

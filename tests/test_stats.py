@@ -40,7 +40,7 @@ def test_running_stats_equal_numpy_on_random_masked_sequences(maybe_jit):
         assert stats.count[k] == len(seen)
         want_mean = seen.mean() if len(seen) else 0.0
         want_std = seen.std() if len(seen) >= 2 else 0.0  # ddof=0; 0 below two values
-        np.testing.assert_allclose(st.stats_mean(stats)[k], want_mean, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(stats.mean[k], want_mean, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(st.stats_std(stats)[k], want_std, rtol=1e-5, atol=1e-6)
 
 

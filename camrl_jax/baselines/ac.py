@@ -58,11 +58,6 @@ class Rollout(NamedTuple):
     done: jax.Array  # [T, n]
 
 
-def stack_steps(steps: Sequence[Rollout]) -> Rollout:
-    """`n` single steps (leaves `[T, ...]`, in time order) -> one `Rollout` `[T, n, ...]`."""
-    return jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *steps)
-
-
 class ACState(struct.PyTreeNode):
     """All learnable state of one task's agent (or of T tasks, every leaf stacked `[T, ...]`)."""
 

@@ -10,6 +10,7 @@ data, so it compiles once for the whole run. `make_task_step` trains the chosen 
 from __future__ import annotations
 
 import functools
+import types
 import warnings
 from typing import NamedTuple
 
@@ -155,17 +156,10 @@ def make_position_step(cfg: CAMRLConfig, has_prior: bool):
     return _jit_counting_traces(step, "the curriculum position step")
 
 
-class TraceCounter:
-    """How many times a jitted function was traced (`n`); jit disabled: not counted."""
-
-    def __init__(self):
-        self.n = 0
-
-
 def _jit_counting_traces(fn, what: str):
     """`jax.jit(fn)` with a live `trace_counter`; a second trace warns. The position step must
     compile once per run (its tests assert `trace_counter.n == 1`)."""
-    counter = TraceCounter()
+    counter = types.SimpleNamespace(n=0)  # the traces so far (jit disabled: not counted)
 
     @functools.wraps(fn)
     def counted(*args):

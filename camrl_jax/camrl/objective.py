@@ -147,12 +147,6 @@ class OmegaInputs(NamedTuple):
     states: jax.Array | None = None
 
 
-def omega(w_t: jax.Array, policy_loss: jax.Array, inp: OmegaInputs, mu1: float) -> jax.Array:
-    """`Omega_t(w_t)`, SPEC section 6 (Eq. 3 plus Eq. 15's basis term); `w_t [P]`:
-    `omega_loss_scale * L(w_t) + omega_penalty(w_t)`."""
-    return omega_loss_scale(inp, mu1) * policy_loss + omega_penalty(w_t, inp)
-
-
 def omega_loss_scale(inp: OmegaInputs, mu1: float) -> jax.Array:
     """`lambda0 (1 + mu1 ||b_t||_1)` `[]`: the weight of `L(w_t)` in `Omega_t` (the part that goes
     through Adam with the policy loss, SPEC section 6)."""

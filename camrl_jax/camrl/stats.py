@@ -61,11 +61,6 @@ def update_stats(stats: RunningStats, x: jax.Array, where: jax.Array | None = No
     )
 
 
-def stats_mean(stats: RunningStats) -> jax.Array:
-    """Running mean `[...]` (0 where nothing has been recorded)."""
-    return stats.mean
-
-
 def stats_std(stats: RunningStats) -> jax.Array:
     """Population standard deviation `[...]`: `sqrt(m2 / count)` (ddof=0), 0 where count < 2."""
     var = jnp.maximum(stats.m2, 0.0) / jnp.maximum(stats.count, 1.0)
