@@ -247,18 +247,7 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             raise ConfigError(f"invalid {name}={getattr(cfg, name)!r}; it must be an integer")
     for name in ("prefill", "replay_capacity", "seed", "ckpt_every"):
         _positive(name, getattr(cfg, name), allow_zero=True)
-    if not isinstance(cfg.demos, str):
-        raise ConfigError(f"invalid demos={cfg.demos!r}; it must be a folder of `make demos`")
-    if cfg.demos and cfg.algo == "ac":
-        raise ConfigError(
-            "demos: the imitation phase is for the replay algorithms (its demonstrations fill "
-            "the replay buffer); ALGO=ac has none"
-        )
-    if not isinstance(cfg.imitation_steps, int) or cfg.imitation_steps < 1:
-        raise ConfigError(
-            f"invalid imitation_steps={cfg.imitation_steps!r}; it must be a positive integer"
-        )
-    _positive("imitation_lr", cfg.imitation_lr)
+    _validate_imitation(cfg)
     for name in ("eval_episodes", "final_eval_episodes"):  # a run must measure something
         if not isinstance(getattr(cfg, name), int) or getattr(cfg, name) < 1:
             raise ConfigError(
@@ -303,6 +292,21 @@ def validate(cfg: TrainConfig, task_set_names=()) -> TrainConfig:
             f"invalid prefill={cfg.prefill}; it must be at least the batch size {s.batch_size}"
         )
     return cfg
+
+
+def _validate_imitation(cfg: TrainConfig) -> None:
+    if not isinstance(cfg.demos, str):
+        raise ConfigError(f"invalid demos={cfg.demos!r}; it must be a folder of `make demos`")
+    if cfg.demos and cfg.algo == "ac":
+        raise ConfigError(
+            "demos: the imitation phase is for the replay algorithms (its demonstrations fill "
+            "the replay buffer); ALGO=ac has none"
+        )
+    if not isinstance(cfg.imitation_steps, int) or cfg.imitation_steps < 1:
+        raise ConfigError(
+            f"invalid imitation_steps={cfg.imitation_steps!r}; it must be a positive integer"
+        )
+    _positive("imitation_lr", cfg.imitation_lr)
 
 
 SIMILARITIES = ("critic_cosine", "actor_cosine", "embedding")

@@ -31,7 +31,6 @@ from camrl_jax.envs import TASK_SETS, TaskEnv, get_task_set
 from camrl_jax.errors import NonFiniteError  # re-exported: `from camrl_jax.train import`
 from camrl_jax.imitation import check_capacity, check_demos, load_demos
 from camrl_jax.interrupt import RunInterrupted, StopRequest
-from camrl_jax.logging import provenance, record_start
 from camrl_jax.loop.context import RunContext, suite_of
 from camrl_jax.loop.device import DeviceEnvLoop
 from camrl_jax.loop.host import HostEnvLoop
@@ -47,6 +46,7 @@ from camrl_jax.run_dir import (
     latest_epoch,
     run_dir_for,
 )
+from camrl_jax.run_log import provenance, record_start
 from camrl_jax.sharding import local_rows
 
 __all__ = ["NonFiniteError", "Trainer", "make_trainer", "train"]

@@ -20,7 +20,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from camrl_jax.logging import provenance, to_jsonable
+from camrl_jax.run_log import provenance, to_jsonable
 from camrl_jax.table import csv_number
 
 SETTINGS = ("tasks", "epochs", "steps_per_epoch", "prefill")
@@ -139,7 +139,7 @@ def _as_typed(path: str) -> str:
 
 
 def made_by(command: str | None = None, source: dict | None = None) -> dict:
-    """A report's provenance: `camrl_jax.logging.provenance` (commit, dirty flag, versions,
+    """A report's provenance: `camrl_jax.run_log.provenance` (commit, dirty flag, versions,
     the command line, or `command`), the date (UTC) and `made_from`, the provenance of the
     score matrices it was rebuilt from (`source`; none when made from the runs)."""
     made = provenance()

@@ -171,8 +171,8 @@ def claim_seed_group(configs: list) -> Path | None:
     from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, validate
     from camrl_jax.config_diff import config_differences
     from camrl_jax.envs import TASK_SETS
-    from camrl_jax.logging import write_json
     from camrl_jax.run_dir import is_run_dir
+    from camrl_jax.run_log import write_json
 
     first = configs[0]
     if len(configs) == 1:

@@ -11,7 +11,7 @@ import pytest
 
 from camrl_jax.config import CAMRLConfig, ConfigError, TrainConfig, validate
 from camrl_jax.config_diff import ABSENT, config_differences
-from camrl_jax.logging import to_jsonable
+from camrl_jax.run_log import to_jsonable
 
 
 def test_the_evaluation_protocol_of_spec_section_12():

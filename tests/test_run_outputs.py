@@ -28,7 +28,7 @@ from test_tables import write_planned  # noqa: E402
 import camrl_jax.train  # noqa: E402
 from camrl_jax.config import CAMRLConfig  # noqa: E402
 from camrl_jax.interrupt import RunInterrupted  # noqa: E402
-from camrl_jax.logging import RECORD_KEYS, STARTS_FILE, tensorboard_scalars  # noqa: E402
+from camrl_jax.run_log import RECORD_KEYS, STARTS_FILE, tensorboard_scalars  # noqa: E402
 
 NAMES = ("a", "b", "c")
 

@@ -15,7 +15,7 @@ import study
 from test_tables import fake_training, write_run
 
 from camrl_jax.aggregate import Estimate
-from camrl_jax.logging import to_jsonable
+from camrl_jax.run_log import to_jsonable
 
 FIX_ARMS = study.STUDIES["fix"][0]
 ARGV = ["--tasks", "mt3", "--epochs", "2", "--seeds", "3", "--bootstrap-reps", "50", "--no-figures"]

@@ -20,7 +20,7 @@ import run  # noqa: E402
 import tables  # noqa: E402
 
 from camrl_jax.envs.registry import TASK_SETS  # noqa: E402
-from camrl_jax.logging import to_jsonable  # noqa: E402
+from camrl_jax.run_log import to_jsonable  # noqa: E402
 from camrl_jax.table import tables_from_csv  # noqa: E402
 
 MT3 = list(TASK_SETS["mt3"].tasks)

@@ -72,7 +72,7 @@ def test_run_writes_the_run_directory(tmp_path):
     md = np.array(list(cells.values()))
     np.testing.assert_allclose(md[:, 0], expected[:, 0], rtol=0, atol=0.05 + 1e-9)
     np.testing.assert_allclose(md[:, 1], expected[:, 1], rtol=0, atol=0.005 + 1e-9)
-    # TensorBoard: scalars at step env_steps, as float32 (logging.py)
+    # TensorBoard: scalars at step env_steps, as float32 (run_log.py)
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     events = EventAccumulator(str(run_dir / "tb"))

@@ -1,4 +1,4 @@
-"""`camrl_jax.logging`: TensorBoard scalars read back from the event file (per task, the
+"""`camrl_jax.run_log`: TensorBoard scalars read back from the event file (per task, the
 aggregate tags, wall time as a float), and the provenance `config.json` records."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from camrl_jax.logging import PROVENANCE_PACKAGES, RunLogger, provenance
+from camrl_jax.run_log import PROVENANCE_PACKAGES, RunLogger, provenance
 
 
 def scalars(run_dir) -> dict:
