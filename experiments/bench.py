@@ -17,52 +17,27 @@ reports the ratio.
 `camrl`: one curriculum position's bookkeeping (selection + Frank-Wolfe) against the K
 single-task updates that follow it.
 
-`brax`: env-steps/s of the on-device Brax epoch against the same suite stepped from Python
-through the generic trainer, and env-only rates of both (a jitted scan, a Python loop).
+`brax` and `train` (`experiments/bench_loops.py`): the on-device Brax epoch against the host
+loop, and the host loop end to end against its parts alone.
 
 `epochs`: CAMRL's parallel and curriculum epochs of one run, alternately, and the parts of a
 curriculum epoch (`experiments/bench_epochs.py`).
-
-`train`: end-to-end env-steps/s of the training loop with acting overlapped with learning
-(`env_steps_per_s`) and without (`sequential_steps_per_s`), with `env_only_steps_per_s` (random
-actions, no learning) and `update_only_steps_per_s` (updates alone, converted to env steps at
-the update-to-data ratio), all measured in the same run. Env steps count every task's step.
-Each phase also reports the CPU cores it kept busy (this process and its env workers), and
-`cpu_bound_ceiling_steps_per_s` is the most any schedule could reach if env stepping and
-updates shared the machine's cores at those costs: `cores / (env_core_s + update_core_s)` per
-env step.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
+
+from bench_loops import bench_brax, bench_train, timed
 
 from camrl_jax.config import ALGOS
 from camrl_jax.sharding import use_all_cpu_cores
 
 PEER = Path(__file__).resolve().parents[1] / ".." / "shared" / "bench" / "torch_peer_sac.py"
-
-
-def _timed(fn, seconds: float) -> tuple[int, float]:
-    """Call `fn()` (which blocks until done) repeatedly for about `seconds`; (calls, elapsed)."""
-    fn()  # warm-up / compile
-    calls, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        fn()
-        calls += 1
-    return calls, time.perf_counter() - start
-
-
-def _peak_memory_mb() -> dict:
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    return {"peak_rss_mb": round(own, 1), "peak_rss_largest_child_mb": round(children, 1)}
 
 
 UPDATE_ALGOS = tuple(a for a in ALGOS if a != "camrl")  # camrl's update is sac's
@@ -150,7 +125,7 @@ def bench_update(args) -> dict:
     rates = {}
     for algo in algos:
         run, per_call = _update_runner(algo, args, mesh)
-        calls, elapsed = _timed(run, args.seconds)
+        calls, elapsed = timed(run, args.seconds)
         rates[algo] = round(calls * per_call * t / elapsed, 1)
     out = {
         "bench": "update",
@@ -220,7 +195,7 @@ def bench_camrl(args) -> dict:
         box["out"] = position(camrl, agents, loss, prior, *masks, states)
         jax.block_until_ready(box["out"])
 
-    calls, pos_s = _timed(run_position, args.seconds)
+    calls, pos_s = timed(run_position, args.seconds)
     omega_inputs = box["out"][2]
     data = rb.Transition(
         jnp.ones((t, 1000, obs_dim)),
@@ -242,7 +217,7 @@ def bench_camrl(args) -> dict:
             )
         jax.block_until_ready(m)
 
-    train_calls, train_s = _timed(run_training, args.seconds)
+    train_calls, train_s = timed(run_training, args.seconds)
     position_ms, training_ms = 1e3 * pos_s / calls, 1e3 * train_s / train_calls
     return {
         "bench": "camrl",
@@ -252,179 +227,6 @@ def bench_camrl(args) -> dict:
         "position_ms": round(position_ms, 2),
         "task_training_updates_ms": round(training_ms, 1),
         "position_fraction_of_training": round(position_ms / training_ms, 4),
-    }
-
-
-class _CoreMeter:
-    """CPU seconds of this process and its live children (env workers), via psutil."""
-
-    def __init__(self):
-        import psutil
-
-        self.me = psutil.Process()
-
-    def cpu_seconds(self) -> float:
-        total = 0.0
-        for p in [self.me, *self.me.children(recursive=True)]:
-            try:
-                t = p.cpu_times()
-                total += t.user + t.system
-            except Exception:  # a worker that just exited
-                pass
-        return total
-
-
-def _timed_cores(fn, seconds: float, meter: _CoreMeter) -> tuple[int, float, float]:
-    """`_timed` plus the cores kept busy meanwhile: `(calls, elapsed, cores)`."""
-    fn()
-    start_cpu, start = meter.cpu_seconds(), time.perf_counter()
-    calls = 0
-    while time.perf_counter() - start < seconds:
-        fn()
-        calls += 1
-    elapsed = time.perf_counter() - start
-    return calls, elapsed, (meter.cpu_seconds() - start_cpu) / elapsed
-
-
-def _time_parts(trainer, args, meter: _CoreMeter, alone: bool) -> dict:
-    """Through the parts' public interfaces: with `alone`, the env's steps and the learner's
-    update each by itself; then the learner's chunks driven by the env loop."""
-    import jax
-    import numpy as np
-
-    learner, loop, env, out = trainer.learner, trainer.loop, trainer.env, {}
-    trainer.prefill()
-    if alone:
-        rng = np.random.default_rng(0)
-        out["env"] = _timed_cores(lambda: env.step(env.random_actions(rng)), args.seconds, meter)
-        update = jax.jit(learner.make_update)
-
-        def run_update():
-            learner.state, m = update(learner.state, learner.replay, jax.random.key(0))
-            jax.block_until_ready(m)
-
-        out["update"] = _timed_cores(run_update, args.seconds, meter)
-        trainer.obs = env.reset()
-    loop.parallel_epoch()  # warm-up, and the next epoch's start (acting refreshed)
-    out["chunk"] = _timed_cores(lambda: learner.train_chunk(loop), args.seconds, meter)
-    learner.fetch_updates()  # the last update (overlap), outside the timing
-    return out
-
-
-def bench_train(args) -> dict:
-    """A host-stepped run's parts: the env alone, the learner's update alone, and the chunks of
-    the env loop with and without overlap (one trainer each)."""
-    import os
-
-    from camrl_jax.config import TrainConfig
-    from camrl_jax.train import Trainer
-
-    cfg = TrainConfig(
-        tasks=args.tasks, envs=args.envs, prefill=args.prefill, progress=False, epochs=1000
-    )
-    meter, rates = _CoreMeter(), {}
-    for overlap in (True, False):
-        trainer = Trainer(cfg.replace(overlap=overlap))
-        try:
-            num_tasks, utd = trainer.num_tasks, cfg.updates_per_step
-            devices, replay_bytes = trainer.mesh.devices.size, trainer.learner.replay_bytes
-            acting = str(trainer.learner.policies.device)
-            timed = _time_parts(trainer, args, meter, alone=overlap)
-        finally:
-            trainer.close()
-        if overlap:
-            (env_calls, env_s, env_cores), (upd_calls, upd_s, upd_cores) = (
-                timed["env"],
-                timed["update"],
-            )
-        calls, elapsed, cores = timed["chunk"]
-        rates[overlap] = (calls * cfg.update_every * num_tasks / elapsed, cores)
-    env_only = env_calls * num_tasks / env_s
-    update_only = upd_calls * cfg.update_every * utd * num_tasks / upd_s / utd
-    (end_to_end, e2e_cores), (sequential, seq_cores) = rates[True], rates[False]
-    machine_cores = len(os.sched_getaffinity(0))
-    core_s_per_step = env_cores / env_only + upd_cores / update_only
-    return {
-        "bench": "train",
-        "tasks": args.tasks,
-        "envs": args.envs,
-        "num_tasks": num_tasks,
-        "devices": devices,
-        "acting_device": acting,
-        "update_every": cfg.update_every,
-        "env_steps_per_s": round(end_to_end, 1),
-        "sequential_steps_per_s": round(sequential, 1),
-        "env_only_steps_per_s": round(env_only, 1),
-        "update_only_steps_per_s": round(update_only, 1),
-        "fraction_of_overlapped": round(end_to_end / min(env_only, update_only), 3),
-        "speedup_vs_sequential": round(end_to_end / sequential, 3),
-        "cores": machine_cores,
-        "env_only_cores": round(env_cores, 2),
-        "update_only_cores": round(upd_cores, 2),
-        "end_to_end_cores": round(e2e_cores, 2),
-        "sequential_cores": round(seq_cores, 2),
-        "cpu_bound_ceiling_steps_per_s": round(machine_cores / core_s_per_step, 1),
-        "replay_bytes": replay_bytes,
-        **_peak_memory_mb(),
-    }
-
-
-def bench_brax(args) -> dict:
-    """The on-device epoch of a Brax suite against the same suite stepped from Python through the
-    generic trainer (`on_device=False`), same config; plus env-only rates of both loops."""
-    import jax
-    import numpy as np
-
-    from camrl_jax.config import TrainConfig
-    from camrl_jax.envs.brax import make_brax_env
-    from camrl_jax.train import make_trainer
-
-    cfg = TrainConfig(
-        tasks=args.tasks, algo="sac", prefill=args.prefill, steps_per_epoch=args.steps,
-        progress=False, epochs=1000,
-    )  # fmt: skip
-    device = make_trainer(cfg, make_brax_env(args.tasks, seed=0))
-    num_tasks = device.env.num_tasks
-    device.prefill()
-    epoch_calls, epoch_s = _timed(device.loop.parallel_epoch, args.seconds)
-    on_device = epoch_calls * cfg.steps_per_epoch * num_tasks / epoch_s
-
-    host = make_trainer(cfg.replace(on_device=False), make_brax_env(args.tasks, seed=0))
-    host.prefill()
-    chunk_calls, chunk_s = _timed(lambda: host.learner.train_chunk(host.loop), args.seconds)
-    host_loop = chunk_calls * cfg.update_every * num_tasks / chunk_s
-
-    rng = np.random.default_rng(0)
-    env = host.env
-    host_env_calls, host_env_s = _timed(lambda: env.step(env.random_actions(rng)), args.seconds)
-    step, n = env.device_env.step, 1000
-
-    @jax.jit
-    def scan_random(state, key):
-        def body(state, k):
-            action = jax.random.uniform(k, (num_tasks, env.act_dim), minval=-1, maxval=1)
-            return step(state, action)[0], None
-
-        return jax.lax.scan(body, state, jax.random.split(key, n))[0]
-
-    box = {"state": env.env_state}
-
-    def run_scan():
-        box["state"] = jax.block_until_ready(scan_random(box["state"], jax.random.key(0)))
-
-    scan_calls, scan_s = _timed(run_scan, args.seconds)
-    return {
-        "bench": "brax",
-        "tasks": args.tasks,
-        "num_tasks": num_tasks,
-        "steps_per_epoch": cfg.steps_per_epoch,
-        "devices": device.mesh.devices.size,
-        "on_device_epoch_steps_per_s": round(on_device, 1),
-        "host_loop_steps_per_s": round(host_loop, 1),
-        "speedup_on_device_vs_host_loop": round(on_device / host_loop, 2),
-        "env_only_on_device_scan_steps_per_s": round(scan_calls * n * num_tasks / scan_s, 1),
-        "env_only_host_loop_steps_per_s": round(host_env_calls * num_tasks / host_env_s, 1),
-        **_peak_memory_mb(),
     }
 
 
