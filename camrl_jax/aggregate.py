@@ -6,7 +6,7 @@ seeds). Across runs (SPEC section 12) every aggregate comes from rliable (Agarwa
 over the `runs x tasks` score matrix: `interval_estimates` (IQM, mean, median, optimality gap,
 each with a 95% stratified-bootstrap CI), `probability_of_improvement` against a baseline and
 `performance_profiles`; `paired_difference` compares two algorithms seed by seed;
-`compare_columns` gathers all of them for a results table (`camrl_jax.table` renders it).
+`compare_columns` gathers all of them for a results table (`camrl_jax.table_format` renders it).
 In `mean_se` NaN marks a missing value: a seed without a value is left out of that entry.
 """
 

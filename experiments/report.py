@@ -21,7 +21,7 @@ from typing import NamedTuple
 import numpy as np
 
 from camrl_jax.run_log import provenance, to_jsonable
-from camrl_jax.table import csv_number
+from camrl_jax.table_format import csv_number
 
 SETTINGS = ("tasks", "epochs", "steps_per_epoch", "prefill")
 """The run settings a table's caption states (kept in `<stem>-scores.json`)."""

@@ -53,7 +53,7 @@ from camrl_jax.aggregate import (
     summarize_over_tasks,
 )
 from camrl_jax.envs.registry import SUCCESS_SUITES, TASK_SETS, score_metric, suite_of_tasks
-from camrl_jax.table import (
+from camrl_jax.table_format import (
     Table,
     comparison_caption,
     comparison_cells,

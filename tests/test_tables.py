@@ -21,7 +21,7 @@ import tables  # noqa: E402
 
 from camrl_jax.envs.registry import TASK_SETS  # noqa: E402
 from camrl_jax.run_log import to_jsonable  # noqa: E402
-from camrl_jax.table import tables_from_csv  # noqa: E402
+from camrl_jax.table_format import tables_from_csv  # noqa: E402
 
 MT3 = list(TASK_SETS["mt3"].tasks)
 FEW_REPS = ["--bootstrap-reps", "50"]  # the bootstrap's cost is what a test of tables pays

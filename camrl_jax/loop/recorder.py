@@ -8,8 +8,8 @@ from pathlib import Path
 
 from camrl_jax import distributed
 from camrl_jax.checkpoint import Checkpointer
-from camrl_jax.results import write_results
 from camrl_jax.run_log import RunLogger
+from camrl_jax.run_results import write_results
 
 
 class Recorder:

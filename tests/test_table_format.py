@@ -1,4 +1,4 @@
-"""`camrl_jax.table`: the table model's best-of-row marking and its Markdown, LaTeX and CSV
+"""`camrl_jax.table_format`: the table model's best-of-row marking and its Markdown, LaTeX and CSV
 writers, and the ready-made-cell tables."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from camrl_jax.table import (
+from camrl_jax.table_format import (
     Table,
     csv_number,
     latex_escape,
