@@ -12,7 +12,9 @@ starts, instead of the random prefill of SPEC section 2, with
 
    `a_det` the agent's deterministic action (`tanh` of the actor's mean, the action evaluation
    takes) summed over the tasks (a per-task network gets only its own task's gradient);
-3. an evaluation of the cloned policies, recorded as epoch -1 (`imitation_record`).
+3. an evaluation of the cloned policies, recorded as epoch -1 (`Trainer.imitation_phase`).
+
+Continuous actions only: a discrete policy's deterministic action (an argmax) has no gradient.
 
 The paper gives no details of its imitation phase. Decided here (README, Ravens): the squared
 error of the deterministic action (the Gaussian log-likelihood at a fixed spread) leaves the
@@ -93,6 +95,16 @@ def load_demos(folder: str, task_names, obs_dim: int, act_dim: int) -> list[rb.T
             )
         )  # fmt: skip
     return demos
+
+
+def env_demos(folder: str, env, task_names) -> list[rb.Transition]:
+    """`load_demos` of `task_names` at the sizes of `env` (a `TaskEnv`); ConfigError for a
+    suite of discrete actions (module docstring)."""
+    if env.discrete:
+        raise ConfigError(
+            "demos: the imitation phase clones continuous actions; these tasks have discrete ones"
+        )
+    return load_demos(folder, task_names, env.obs_dim, env.act_dim)
 
 
 def check_capacity(demos: list[rb.Transition], task_names, capacity: int) -> None:

@@ -4,11 +4,11 @@ A `Trainer` is a `RunContext` (the tasks, environments, mesh, keys, counters and
 learner (replay-backed `Agent` or the rollout-backed `ac`), an env loop (host-stepped, or on
 device for a pure-JAX suite such as Brax unless `cfg.on_device` is off) and a schedule
 (parallel mode, or CAMRL's Algorithm 1, `camrl_jax.camrl.schedule`), each picked by
-`cfg.algo`'s row of the registry (`camrl_jax.algorithms`); `Trainer.run` trains the epochs and
-writes the run directory through a `Recorder`. `train` validates the config once, refuses a bad
-run directory or device count before any environment is built, resumes a run directory that
-holds a checkpoint, and turns a signal into a checkpoint at the epoch's end
-(`camrl_jax.interrupt`).
+`cfg.algo`'s row of the registry (`camrl_jax.algorithms`); `Trainer.run` trains the epochs (after
+the random prefill, or `camrl_jax.imitation`'s phase) and writes the run directory (`Recorder`).
+`train` validates the config once, refuses a bad run directory or device count before any
+environment is built, resumes a run directory that holds a checkpoint, and turns a signal into
+a checkpoint at the epoch's end (`camrl_jax.interrupt`).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from camrl_jax.checkpoint import Checkpointer, abstract, check_compatible
 from camrl_jax.config import RESUMABLE_FIELDS, ConfigError, TrainConfig, validate
 from camrl_jax.envs import TASK_SETS, TaskEnv, get_task_set
 from camrl_jax.errors import NonFiniteError  # re-exported: `from camrl_jax.train import`
-from camrl_jax.imitation import check_capacity, check_demos, load_demos
+from camrl_jax.imitation import check_capacity, check_demos, env_demos
 from camrl_jax.interrupt import RunInterrupted, StopRequest
 from camrl_jax.loop.context import RunContext, suite_of
 from camrl_jax.loop.device import DeviceEnvLoop
@@ -78,10 +78,10 @@ class Trainer:
             check_prior(cfg, ctx.task_names)  # before the networks are built
             learner = make_learner(cfg, ctx.env, ctx.num_tasks)
             # the demonstrations of the imitation phase (a resumed run has done it)
-            self.demos = None
-            if cfg.demos and replay_capacity is None:
-                env = ctx.env
-                self.demos = load_demos(cfg.demos, ctx.task_names, env.obs_dim, env.act_dim)
+            resumed = replay_capacity is not None
+            self.demos = (
+                env_demos(cfg.demos, ctx.env, ctx.task_names) if cfg.demos and not resumed else None
+            )
             if row.learner == "rollout":
                 self.learner = RolloutLearner(ctx, learner)
             else:

@@ -188,3 +188,12 @@ def test_a_replay_capacity_below_the_demonstrations_is_refused(tmp_path):
     cfg = tiny_train_config(out=str(tmp_path / "run"), demos=str(tmp_path / "demos"))
     with pytest.raises(ConfigError, match="fewer than the 12 demonstration transitions of fake-2"):
         train(cfg.replace(replay_capacity=10), env)
+
+
+def test_discrete_actions_are_refused(tmp_path):
+    env = FakeTaskEnv()
+    env.discrete = True
+    write_demos(tmp_path / "demos", env.task_names)
+    cfg = tiny_train_config(out=str(tmp_path / "run"), demos=str(tmp_path / "demos"))
+    with pytest.raises(ConfigError, match="clones continuous actions"):
+        train(cfg, env)
