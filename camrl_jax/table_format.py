@@ -238,9 +238,10 @@ def _ci(e: Estimate | None, digits: int) -> str:
     return "–" if e is None else f"{e.point:.{digits}f} [{e.low:.{digits}f}, {e.high:.{digits}f}]"
 
 
-def comparison_cells(c: Comparison) -> tuple[list[str], list[list[str]]]:
-    """Header and `[column][cell]` texts of the aggregate table: `point [low, high]`."""
-    digits = 2 if c.score == "success" else 1
+def comparison_cells(c: Comparison, return_digits: int = 1) -> tuple[list[str], list[list[str]]]:
+    """Header and `[column][cell]` texts of the aggregate table: `point [low, high]`, returns
+    with `return_digits` decimals."""
+    digits = 2 if c.score == "success" else return_digits
     names = list(next(iter(c.estimates.values())))
     metrics = sorted({m for p in c.paired.values() for m in p}, reverse=True)
     header = ["algorithm", *names]
@@ -252,7 +253,7 @@ def comparison_cells(c: Comparison) -> tuple[list[str], list[list[str]]]:
         if c.baseline:
             paired = c.paired.get(column, {})
             row.append(_ci(c.improvement.get(column), 2))
-            row += [_ci(paired.get(m), 2 if m == "success" else 1) for m in metrics]
+            row += [_ci(paired.get(m), 2 if m == "success" else return_digits) for m in metrics]
         rows.append(row)
     return header, rows
 

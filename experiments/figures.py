@@ -321,7 +321,7 @@ def comparison_figures(
         save(fig, paths["comparison_curves"])
     finals = {column: load_runs(paths_) for column, paths_ in dirs.items()}
     score = score_metric(first.suite)
-    scores = {c: getattr(r, score) for c, r in finals.items()}
+    scores = {c: r.success if score == "success" else r.returns for c, r in finals.items()}
     estimates = interval_estimates(scores, gap=score == "success", reps=reps)
     names = list(next(iter(estimates.values())))
     fig, _ = plot_utils.plot_interval_estimates(

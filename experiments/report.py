@@ -23,7 +23,7 @@ import numpy as np
 from camrl_jax.run_log import provenance, to_jsonable
 from camrl_jax.table_format import csv_number
 
-SETTINGS = ("tasks", "epochs", "steps_per_epoch", "prefill")
+SETTINGS = ("tasks", "epochs", "steps_per_epoch", "prefill", "demos")
 """The run settings a table's caption states (kept in `<stem>-scores.json`)."""
 
 
@@ -52,7 +52,8 @@ def budget_text(config: dict, env_steps: dict | None = None) -> str:
     epochs, steps, prefill = (config.get(k) for k in ("epochs", "steps_per_epoch", "prefill"))
     if not (isinstance(epochs, int) and isinstance(steps, int)):
         return "an unknown number of env steps per task"
-    train, prefill = epochs * steps, prefill or 0
+    demos = config.get("demos")  # the imitation phase instead of the random prefill
+    train, prefill = epochs * steps, 0 if demos else prefill or 0
     total = train + prefill
     parts = [f"{epochs} epochs x {steps} = {train:,} training steps", "evaluation not counted"]
     other = [
@@ -63,6 +64,8 @@ def budget_text(config: dict, env_steps: dict | None = None) -> str:
     if other:
         parts.append(f"recorded otherwise: {', '.join(other)}")
     counted = f"counting the {prefill:,} random prefill steps" if prefill else "no prefill"
+    if demos:
+        counted = "no random prefill: an imitation phase on demonstrations first"
     return f"{total:,} env steps per task, {counted} ({'; '.join(parts)})"
 
 

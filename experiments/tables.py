@@ -52,7 +52,13 @@ from camrl_jax.aggregate import (
     mean_se,
     summarize_over_tasks,
 )
-from camrl_jax.envs.registry import SUCCESS_SUITES, TASK_SETS, score_metric, suite_of_tasks
+from camrl_jax.envs.registry import (
+    SUCCESS_SUITES,
+    TASK_SETS,
+    return_digits,
+    score_metric,
+    suite_of_tasks,
+)
 from camrl_jax.table_format import (
     Table,
     comparison_caption,
@@ -167,8 +173,9 @@ def build_tables(task_names, results: dict, suite: str | None = None, note: str 
                 f"[S, T] with T = {len(names)} tasks"
             )
         arrays[key] = (ret, suc)
-    metrics = [("return", 0, 1, "Deterministic evaluation return")]
-    if (suite or suite_of(names)) in SUCCESS_SUITES:
+    suite = suite or suite_of(names)
+    metrics = [("return", 0, return_digits(suite), "Deterministic evaluation return")]
+    if suite in SUCCESS_SUITES:
         metrics.append(("success", 1, 2, "Deterministic evaluation success rate"))
     tables, t = [], len(names)
     for name, index, digits, what in metrics:
@@ -237,7 +244,7 @@ def write_tables(
     comparison = compare_runs(runs, suite, baseline, reps)
     sizes = [len(r.seeds) for r in runs.values()]
     caption = comparison_caption(comparison, sizes, len(names), note)
-    header, rows = comparison_cells(comparison)
+    header, rows = comparison_cells(comparison, return_digits(suite))
     made = made_by(command, source)
     made_line = provenance_text(made, f"{stem}-scores.json", bool(run_dirs))
     heading = f"{title}: {settings['tasks']}" if settings.get("tasks") else title

@@ -20,6 +20,7 @@ import figures  # noqa: E402
 
 from camrl_jax import soft_rank  # noqa: E402
 from camrl_jax.camrl.ranking import hard_rank  # noqa: E402
+from camrl_jax.envs.registry import TASK_SETS  # noqa: E402
 
 NAMES = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3")
 CURRICULUM = (3, 5, 6)  # epochs in curriculum mode; warm-up is 2 epochs
@@ -76,13 +77,19 @@ def camrl_record(rng, epoch: int, num: int, evaluate: bool) -> dict:
 
 
 def write_run(
-    path: Path, seed: int, algo: str = "camrl", epochs: int = 8, names=NAMES, diagnostics=False
+    path: Path,
+    seed: int,
+    algo: str = "camrl",
+    epochs: int = 8,
+    names=NAMES,
+    diagnostics=False,
+    tasks="mt10",
 ) -> Path:
     """A run directory with `config.json` and `metrics.jsonl`; evaluation every 2nd epoch;
     with `diagnostics`, the actors' squared norms every epoch."""
     rng = np.random.default_rng(seed)
     path.mkdir(parents=True)
-    settings = {"tasks": "mt10", "algo": algo, "seed": seed, "epochs": epochs}
+    settings = {"tasks": tasks, "algo": algo, "seed": seed, "epochs": epochs}
     settings |= {"steps_per_epoch": STEPS, "prefill": PREFILL, "camrl": {"warmup_epochs": 2}}
     config = {"config": settings}
     (path / "config.json").write_text(json.dumps({**config, "task_names": list(names)}))
@@ -350,6 +357,21 @@ def test_comparison_figures(tmp_path):
     assert set(paths) == {"comparison_curves", "interval_estimates", "performance_profile"}
     for path in paths.values():
         assert path.parent == tmp_path / "figs" and path.read_bytes()[:8] == PNG
+
+
+def test_comparison_figures_of_a_suite_scored_by_its_return(tmp_path):
+    """Ravens' aggregates score the return (`registry.score_metric`): the interval estimates
+    and profiles are drawn from the runs' returns."""
+    ravens = TASK_SETS["ravens10"].tasks[:4]
+    dirs = {
+        algo: [
+            write_run(tmp_path / algo / f"seed{s}", s, "sac", names=ravens, tasks=",".join(ravens))
+            for s in range(2)
+        ]
+        for algo in ("sac", "mtsac")
+    }
+    paths = figures.comparison_figures(dirs, tmp_path / "figs", reps=20, band_reps=20)
+    assert paths["interval_estimates"].read_bytes()[:8] == PNG
 
 
 def test_soft_rank_is_the_paper_figure_command(tmp_path, capsys):

@@ -192,6 +192,8 @@ def test_success_rows_only_for_suites_with_a_success_flag(tmp_path):
     runs = {"sac": runs_of(ravens, np.full((2, 2), 0.5), np.zeros((2, 2)))}
     text = tables.algorithm_table(tmp_path, runs, reps=50)
     assert "success rate" in text and "## Aggregates (return)" in text
+    # a return in [0, 1] with 3 decimals, in the per-task table and the aggregates
+    assert f"| {ravens[0]} | 0.500 (0.000) |" in text and "| sac | 0.500 [0.500, 0.500] |" in text
     runs = {"sac": runs_of(["a", "b"], np.ones((2, 2)), np.zeros((2, 2)))}
     assert "success rate" in tables.algorithm_table(tmp_path, runs, "metaworld", reps=50)
     assert "success rate" not in tables.algorithm_table(tmp_path, runs, reps=50)
@@ -207,6 +209,12 @@ def test_protocol_text_states_budget_seeds_and_episodes():
     assert "fewer than 3 seeds" in tables.protocol_text(config, 2, [50])
     assert "1-50 deterministic episodes" in tables.protocol_text(config, 3, [1, 50, None])
     assert "episodes not recorded" in tables.protocol_text(config, 3, [None])
+    # an imitation phase instead of the random prefill: the prefill setting counts nothing
+    imitated = {"epochs": 10, "steps_per_epoch": 30, "prefill": 300, "demos": "runs/demos"}
+    assert tables.protocol_text(imitated, 3, [10]).startswith(
+        "Budget: 300 env steps per task, no random prefill: an imitation phase on "
+        "demonstrations first (10 epochs x 30 = 300 training steps; evaluation not counted)"
+    )
 
 
 def test_build_tables_checks_shapes():

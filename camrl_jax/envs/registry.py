@@ -189,6 +189,16 @@ RETURN_SCORED_SUITES = ("ravens",)
 is the episode's total reward in [0, 1], what Ravens and the paper report as "success (%)"."""
 
 
+UNIT_RETURN_SUITES = ("minigrid", "ravens")
+"""Suites whose episode return lies in [0, 1] (MiniGrid's `1 - 0.9 t / T` on success, Ravens'
+total reward): tables show it with 3 decimals (`return_digits`), the others with 1."""
+
+
+def return_digits(suite: str | None) -> int:
+    """Decimals of a return in a table of `suite`'s tasks (`UNIT_RETURN_SUITES`)."""
+    return 3 if suite in UNIT_RETURN_SUITES else 1
+
+
 def score_metric(suite: str | None) -> str:
     """The score of a table's aggregates: the success rate where the suite has one (except
     `RETURN_SCORED_SUITES`), else the return."""
