@@ -130,12 +130,14 @@ def first_seed(runs) -> str:
 
 def budget(runs, seeds: str | None = None) -> str:
     """'<tasks>, <E> epochs x <K> env steps per task (+ <P> prefill), <seeds>' from the first
-    run's `config.json` ('?' where it lacks a field); `seeds` defaults to `seed_count(runs)`."""
+    run's `config.json` ('?' where it lacks a field; '(after imitation)' for a run with
+    demonstrations, which has no prefill); `seeds` defaults to `seed_count(runs)`."""
     cfg = runs[0].config.get("config", {})
     get = lambda name: cfg.get(name, "?")
+    first = "after imitation" if cfg.get("demos") else f"+ {get('prefill')} prefill"
     return (
         f"{get('tasks')}, {get('epochs')} epochs x {get('steps_per_epoch')} env steps per task "
-        f"(+ {get('prefill')} prefill), {seeds or seed_count(runs)}"
+        f"({first}), {seeds or seed_count(runs)}"
     )
 
 

@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
 import camrl_figures  # noqa: E402
 import figures  # noqa: E402
+import plots  # noqa: E402
 
 from camrl_jax import soft_rank  # noqa: E402
 from camrl_jax.camrl.ranking import hard_rank  # noqa: E402
@@ -372,6 +373,10 @@ def test_comparison_figures_of_a_suite_scored_by_its_return(tmp_path):
     }
     paths = figures.comparison_figures(dirs, tmp_path / "figs", reps=20, band_reps=20)
     assert paths["interval_estimates"].read_bytes()[:8] == PNG
+    runs = [plots.load_run(d) for d in dirs["sac"]]
+    assert "(+ 2 prefill)" in plots.budget(runs)
+    runs[0].config["config"]["demos"] = "runs/demos"  # an imitation phase instead
+    assert "x 4 env steps per task (after imitation)" in plots.budget(runs)
 
 
 def test_soft_rank_is_the_paper_figure_command(tmp_path, capsys):
