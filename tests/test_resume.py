@@ -267,6 +267,24 @@ def launch(args: list) -> subprocess.Popen:
     )
 
 
+WARNING_LINE = re.compile(r"^\S+\.py:\d+: \w*Warning: ")
+
+
+def own_lines(err: str) -> list[str]:
+    """The lines of a run's stderr without Python warnings (`file.py:N: XWarning: ...` and the
+    source line after it) that libraries print: a test process killed elsewhere in the suite
+    can leave a truncated entry in the shared JAX compilation cache, which JAX reports reading
+    as a UserWarning and then recompiles."""
+    lines, skip = [], False
+    for line in err.strip().splitlines():
+        if WARNING_LINE.match(line):
+            skip = True
+        elif not (skip and line.startswith(" ")):
+            lines.append(line)
+            skip = False
+    return lines
+
+
 def finish(proc: subprocess.Popen, timeout: float = 300) -> str:
     """Wait for `proc` to succeed; its stderr."""
     _, err = proc.communicate(timeout=timeout)
@@ -328,7 +346,7 @@ def test_interrupted_and_killed_run_resumes_exactly(tmp_path):
     assert proc.returncode == 130, err
     done = epochs_logged(run_dir)
     assert 1 <= done < EPOCHS and committed(run_dir)[-1] == done
-    assert err.strip().splitlines() == [
+    assert own_lines(err) == [
         f"SIGINT: stopped after epoch {done} of {EPOCHS} and saved a checkpoint in {run_dir}; "
         f"resume with: make experiment OUT={run_dir}"
     ]
