@@ -60,7 +60,8 @@ def pytest_generate_tests(metafunc):
 HEAVIEST_FIRST = (
     "test_resume", "test_sharding", "test_reference_outputs", "test_algorithms", "test_sac",
     "test_evaluate", "test_envs_brax", "test_ac", "test_shared_sac", "test_loop_device",
-    "test_train", "test_envs_metaworld", "test_figures", "test_distral", "test_softmodule",
+    "test_train", "test_envs_metaworld", "test_envs_ravens", "test_imitation", "test_figures",
+    "test_distral", "test_softmodule",
     "test_camrl_schedule", "test_curriculum", "test_env_state", "test_sac_discrete",
     "test_run_outputs", "test_cli", "test_frank_wolfe", "test_worker_restart", "test_checkpoint",
 )  # fmt: skip

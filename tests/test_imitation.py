@@ -84,10 +84,10 @@ def drawn_state():
     return jax.tree.map(draw, shapes)
 
 
-@pytest.mark.pure
 def test_behaviour_cloning_equals_adam_on_each_tasks_own_loss():
     """Two steps of the phase equal, task by task, optax's Adam on that task's own squared
-    error of `tanh(mean)` on the same batches; nothing but the actors moves."""
+    error of `tanh(mean)` on the same batches; nothing but the actors moves. (Op by op only:
+    the runs below and in test_resume.py imitate jitted.)"""
     state = drawn_state()
     replay, key, steps, lr = demo_replay(), jax.random.key(1), 2, 1e-2
     new, before, after = make_imitation(AGENT, 8, steps, lr)(state, replay, key)
