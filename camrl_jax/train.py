@@ -77,7 +77,8 @@ class Trainer:
         try:
             check_prior(cfg, ctx.task_names)  # before the networks are built
             learner = make_learner(cfg, ctx.env, ctx.num_tasks)
-            # the demonstrations of the imitation phase (a resumed run has done it)
+            # the demonstrations of the imitation phase (`train` gives `replay_capacity` only
+            # to a resumed run, which has done it)
             resumed = replay_capacity is not None
             self.demos = (
                 env_demos(cfg.demos, ctx.env, ctx.task_names) if cfg.demos and not resumed else None
