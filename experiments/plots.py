@@ -18,6 +18,7 @@ import numpy as np
 from matplotlib.ticker import MaxNLocator
 
 from camrl_jax.config_diff import config_differences
+from camrl_jax.envs.registry import suite_of_tasks
 
 STYLE = {
     "font.size": 11,
@@ -45,8 +46,6 @@ class Run(NamedTuple):
     @property
     def suite(self) -> str | None:
         """The suite of the run's tasks (None: not a registered one)."""
-        from camrl_jax.envs.registry import suite_of_tasks
-
         return suite_of_tasks(str(self.config.get("config", {}).get("tasks", "")))
 
 
