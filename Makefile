@@ -138,11 +138,15 @@ help:
 
 setup: $(STAMP)
 
-# Re-installs only when pyproject.toml changes.
+# Re-installs only when pyproject.toml changes. uv installs the project's 1 GB of wheels in
+# about 20 s on a fresh machine, pip in about 75 (both downloading); pip installs them where uv
+# cannot (uv reads no pip.conf: an index that only pip's configuration names).
+UV_VERSION := 0.13.15
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev]'
+	($(PY) -m pip install --quiet uv==$(UV_VERSION) && \
+		$(PY) -m uv pip install --quiet --python $(PY) -e '.[dev]') || \
+		($(PY) -m pip install --quiet --upgrade pip && $(PY) -m pip install --quiet -e '.[dev]')
 	touch $(STAMP)
 
 # The whole suite with jit disabled (the user's requirement), every `pure` test also jitted in
