@@ -12,9 +12,10 @@ The public API, short and explicit:
 - the baselines (`ALGO=ac, mtsac, mhsac, pcgrad, distral, softmodule, yolor`): the `Agent`
   interface in `camrl_jax.agent`, the registry of every `ALGO` in `camrl_jax.algorithms`, the
   algorithms in `camrl_jax.baselines`;
-- training: `train` and `Trainer` in `camrl_jax.train` compose the runtime parts of
-  `camrl_jax.loop` (run context, host-stepped or on-device env loop, replay- or rollout-backed
-  learner, parallel schedule or CAMRL's Algorithm 1 from `camrl_jax.camrl.schedule`, recorder).
+- training: `train` in `camrl_jax.train` runs the parts of `camrl_jax.loop` that `build_parts`
+  composes (run context, host-stepped or on-device env loop, replay- or rollout-backed learner,
+  parallel schedule or CAMRL's Algorithm 1 from `camrl_jax.camrl.schedule`; recorder):
+  `camrl_jax/loop/README.md`.
 """
 
 from camrl_jax import replay

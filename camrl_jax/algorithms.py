@@ -1,15 +1,16 @@
 """The algorithm registry: one row per `ALGO`, read by the training loop, the CLI and the tools.
 
-A row says what the loop builds for an algorithm: its learner (`make`: an `Agent` of
-`camrl_jax.agent` for the replay-backed algorithms, the rollout functions `AC` for `ac`), the
-kind of loop that feeds it (`learner`: "replay" or "rollout"), what an epoch is (`schedule`:
-"parallel", or CAMRL's mode switch, "camrl"), whether all tasks share one network, and whether
-a multi-process run supports it. `config.ALGOS` is the one list of names; the rows follow it
-(checked at import).
+A row says what `camrl_jax.train.build_parts` builds for an algorithm, as factories: its
+functions (`make`: an `Agent` of `camrl_jax.agent` for the replay-backed algorithms, the rollout
+functions `AC` for `ac`), the learner that holds and feeds them (`learner`: `ReplayLearner` or
+`RolloutLearner`), what an epoch is (`schedule`: parallel mode, or CAMRL's Algorithm 1), whether
+all tasks share one network, and whether a multi-process run supports it. `config.ALGOS` is the
+one list of names; the rows follow it (checked at import).
 """
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -21,19 +22,37 @@ from camrl_jax.baselines.pcgrad import pcgrad
 from camrl_jax.baselines.shared_sac import make_shared_sac
 from camrl_jax.baselines.softmodule import make_softmodule_networks
 from camrl_jax.baselines.yolor import make_yolor_networks
+from camrl_jax.camrl.schedule import CAMRLSchedule
 from camrl_jax.config import ALGOS, TrainConfig
+from camrl_jax.loop.learner import ReplayLearner, RolloutLearner
+from camrl_jax.loop.positions import make_positions
+from camrl_jax.loop.schedule import ParallelSchedule
 from camrl_jax.sac import SAC, make_sac, sac_agent
 
 if TYPE_CHECKING:
     from camrl_jax.envs import TaskEnv
+    from camrl_jax.loop.context import RunContext
+    from camrl_jax.loop.parts import EnvLoop, Learner, Schedule
+
+
+def parallel_schedule(ctx: RunContext, learner: Learner, loop: EnvLoop) -> Schedule:
+    """Every epoch trains all tasks together (SPEC section 2)."""
+    return ParallelSchedule(loop)
+
+
+def camrl_schedule(ctx: RunContext, learner: Learner, loop: EnvLoop) -> Schedule:
+    """CAMRL's Algorithm 1 over `loop`, its positions stepping one task on `loop`'s kind."""
+    make_task_sac = functools.partial(env_sac, ctx.cfg, ctx.env)  # (regulariser) -> SAC
+    return CAMRLSchedule(ctx, learner, loop, make_positions(ctx, learner, loop), make_task_sac)
 
 
 class Algorithm(NamedTuple):
-    """One `ALGO`: `make(cfg, env, num_tasks)` builds its learner (module docstring)."""
+    """One `ALGO`: `make(cfg, env, num_tasks)` builds its functions (module docstring)."""
 
     make: Callable[[TrainConfig, TaskEnv, int], Agent | AC]
-    learner: str = "replay"  # "replay": an Agent fed from the replay buffer; "rollout": AC
-    schedule: str = "parallel"  # "parallel": every epoch trains all tasks; "camrl": Algorithm 1
+    # (ctx, made, replay_capacity, demos) -> Learner: an Agent fed from the replay buffer, or AC
+    learner: Callable[..., Learner] = ReplayLearner
+    schedule: Callable[[RunContext, Learner, EnvLoop], Schedule] = parallel_schedule
     shared_network: bool = False  # one network for all tasks (replicated on the task mesh)
     multi_process: bool = True  # a multi-process run supports it (ac: one process)
 
@@ -98,9 +117,9 @@ def _shared_sac(cfg: TrainConfig, env: TaskEnv, num_tasks: int) -> Agent:
 
 _SHARED = dict(make=_shared_sac, shared_network=True)
 ALGORITHMS: dict[str, Algorithm] = {
-    "camrl": Algorithm(_stacked_sac, schedule="camrl"),
+    "camrl": Algorithm(_stacked_sac, schedule=camrl_schedule),
     "sac": Algorithm(_stacked_sac),
-    "ac": Algorithm(_ac, learner="rollout", multi_process=False),
+    "ac": Algorithm(_ac, learner=RolloutLearner, multi_process=False),
     "mtsac": Algorithm(**_SHARED),
     "mhsac": Algorithm(**_SHARED),
     "pcgrad": Algorithm(**_SHARED),
@@ -113,7 +132,7 @@ if tuple(ALGORITHMS) != ALGOS:
 
 SHARED_NETWORK_ALGOS = tuple(name for name, row in ALGORITHMS.items() if row.shared_network)
 MULTI_PROCESS_ALGOS = tuple(name for name, row in ALGORITHMS.items() if row.multi_process)
-REPLAY_ALGOS = tuple(name for name, row in ALGORITHMS.items() if row.learner == "replay")
+REPLAY_ALGOS = tuple(name for name, row in ALGORITHMS.items() if row.learner is ReplayLearner)
 
 
 def make_learner(cfg: TrainConfig, env: TaskEnv, num_tasks: int | None = None) -> Agent | AC:

@@ -2,37 +2,17 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 
 import numpy as np
 
 from camrl_jax.envs import TaskEnv
-from camrl_jax.errors import NonFiniteError
+from camrl_jax.errors import check_finite
 
 MAX_DISCARDED_EPISODES = 10
 """An evaluation gives up (RuntimeError naming the task) when more than this many episodes of
 one task were cut short by a crashed env worker: a worker that crashes in every episode, with
 successful steps between (so the env never gives up itself), would otherwise never finish."""
-
-
-def check_finite(
-    values: dict, task_names: Sequence[str], during: str | Callable[[int], str]
-) -> None:
-    """Raise `NonFiniteError` naming the quantity and the task of the first NaN/inf in
-    `values` (`{quantity: [T, ...]}`, in checking order, rows in `task_names` order); `during`
-    says where ("mutual evaluation ..."), or `during(t)` for the row `t` found."""
-    for name, x in values.items():
-        x = np.asarray(x)
-        if not np.issubdtype(x.dtype, np.inexact):
-            continue  # integer actions and uint8 frames are always finite
-        bad = np.flatnonzero(~np.isfinite(x.reshape(len(task_names), -1)).all(axis=1))
-        if bad.size:
-            t = int(bad[0])
-            where = during(t) if callable(during) else during
-            raise NonFiniteError(
-                f"non-finite {name} in task '{task_names[t]}' during {where}; stopping "
-                "(everything written so far is kept)"
-            )
 
 
 def too_many_crashes(task_name: str, during: str) -> RuntimeError:
@@ -72,11 +52,11 @@ def evaluate(env: TaskEnv, policy: Callable[[np.ndarray], np.ndarray], episodes:
     obs = env.reset()
     restarts = env.worker_restart_counts()  # a restart inside reset() cuts no episode
     while (done_count < episodes).any():
-        during = lambda t: f"evaluation (its episode {done_count[t] + 1}; {episodes} counted)"
+        when = lambda t: f"during evaluation (its episode {done_count[t] + 1}; {episodes} counted)"
         actions = np.asarray(policy(obs))
-        check_finite({"action": actions}, names, during)
+        check_finite({"action": actions}, names, when)
         result = env.step(actions)
-        check_finite({"reward": result.reward, "observation": result.next_obs}, names, during)
+        check_finite({"reward": result.reward, "observation": result.next_obs}, names, when)
         now = env.worker_restart_counts()
         crashed, restarts = now > restarts, now
         running += result.reward
@@ -94,5 +74,5 @@ def evaluate(env: TaskEnv, policy: Callable[[np.ndarray], np.ndarray], episodes:
         succeeded[finished] = False
         obs = result.obs
     mean_return = returns.mean(axis=1)
-    check_finite({"return": mean_return}, names, f"evaluation ({episodes} episodes)")
+    check_finite({"return": mean_return}, names, f"during evaluation ({episodes} episodes)")
     return mean_return, successes.mean(axis=1)

@@ -12,7 +12,7 @@ starts, instead of the random prefill of SPEC section 2, with
 
    `a_det` the agent's deterministic action (`tanh` of the actor's mean, the action evaluation
    takes) summed over the tasks (a per-task network gets only its own task's gradient);
-3. an evaluation of the cloned policies, recorded as epoch -1 (`Trainer.imitation_phase`).
+3. an evaluation of the cloned policies, recorded as epoch -1 (`camrl_jax.train.imitation_phase`).
 
 Continuous actions only: a discrete policy's deterministic action (an argmax) has no gradient.
 

@@ -8,7 +8,10 @@
 - `sampled_update(sample, update) -> one_step(state, key, *args)`: one update on a fresh batch,
   `k_sample, k_update = split(key)`, `update(state, sample(k_sample, *args), k_update)`;
 - `scan_updates(one_step, state, key, num_updates, key_shape) -> (state, metrics)`: `G` of them
-  in one `lax.scan` over `split(key, (G, *key_shape))`, the metrics averaged over the G steps.
+  in one `lax.scan` over `split(key, (G, *key_shape))`, the metrics averaged over the G steps;
+- `stepped_state(state, tau, actor, critic, alpha)`: the end of a SAC-style step (stacked SAC,
+  the shared-network baselines, Distral's task learners): new parameters and optimiser states,
+  the Polyak target update, the step count.
 """
 
 from __future__ import annotations
@@ -75,3 +78,24 @@ def scan_updates(
     keys = jax.random.split(key, (num_updates, *key_shape))
     state, metrics = jax.lax.scan(one_step, state, keys)
     return state, jax.tree.map(lambda m: jnp.mean(m, axis=0), metrics)
+
+
+def stepped_state(state: Any, tau: float, actor: tuple, critic: tuple, alpha: tuple | None = None):
+    """`state` after one SAC-style gradient step: `actor`, `critic` and, with entropy tuning,
+    `alpha` are `(new parameters, new optimiser state)` (of the actor, the twin critics and
+    `log_alpha`); the target critics move by Polyak averaging, `tau Q + (1 - tau) Qbar`
+    (`optax.incremental_update`), and `steps` by one."""
+    (actor_params, actor_opt_state), (critic_params, critic_opt_state) = actor, critic
+    changes = dict(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_critic_params=optax.incremental_update(
+            critic_params, state.target_critic_params, tau
+        ),
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        steps=state.steps + 1,
+    )
+    if alpha is not None:
+        changes.update(log_alpha=alpha[0], alpha_opt_state=alpha[1])
+    return state.replace(**changes)

@@ -40,7 +40,7 @@ from camrl_jax import replay as rb
 from camrl_jax.agent import POLICY_FIELDS, Agent, actor_sq_norms, keep_fields
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import make_networks, masked_log_softmax, sample_tanh_gaussian
-from camrl_jax.optim import gradient_step, opt_step, sampled_update, scan_updates
+from camrl_jax.optim import gradient_step, opt_step, sampled_update, scan_updates, stepped_state
 from camrl_jax.sharding import shard_tasks
 
 Params = Any
@@ -283,16 +283,12 @@ def make_sac(
             log_prob, state.action_mask,
         )  # fmt: skip
 
-        target = optax.incremental_update(critic_params, state.target_critic_params, cfg.tau)
-        new_state = state.replace(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=target,
-            log_alpha=log_alpha,
-            actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state,
-            alpha_opt_state=alpha_opt_state,
-            steps=state.steps + 1,
+        new_state = stepped_state(
+            state,
+            cfg.tau,
+            (actor_params, actor_opt_state),
+            (critic_params, critic_opt_state),
+            (log_alpha, alpha_opt_state),
         )
         metrics = {
             "critic_loss": c_loss,

@@ -52,7 +52,7 @@ def bench_epochs(args, env=None, **changes) -> dict:
     curriculum epoch of the same run (its state carries on from epoch to epoch). `env` and
     `changes` (config fields) are the tests'."""
     from camrl_jax.config import TrainConfig
-    from camrl_jax.train import Trainer
+    from camrl_jax.train import build_parts
 
     cfg = TrainConfig(
         tasks=args.tasks,
@@ -63,14 +63,14 @@ def bench_epochs(args, env=None, **changes) -> dict:
         progress=False,
         epochs=1000,
     ).replace(**changes)
-    trainer = Trainer(cfg, env)
+    run = build_parts(cfg, env)
     try:
-        schedule, timer = trainer.schedule, PartTimer()
+        schedule, timer = run.schedule, PartTimer()
         timer.wrap(schedule, "mutual_evaluation", "mutual_eval_s")
         timer.wrap(schedule, "_position", "position_s", block=True)
         timer.wrap(schedule.positions, "collect_task", "task_collect_s")
         timer.wrap(schedule.positions, "train_task", "train_task_s")
-        trainer.prefill()
+        run.loop.prefill()
         mode = {"curriculum": False}
         schedule.curriculum = lambda epoch, i_mul: mode["curriculum"]
         epochs = {"parallel": [], "curriculum": []}
@@ -87,9 +87,9 @@ def bench_epochs(args, env=None, **changes) -> dict:
                 if round_:
                     epochs[kind].append(elapsed)
                     parts[kind].append(taken)
-        num_tasks, devices = trainer.num_tasks, trainer.mesh.devices.size
+        num_tasks, devices = run.ctx.num_tasks, run.ctx.mesh.devices.size
     finally:
-        trainer.close()
+        run.close()
     median = lambda xs: round(statistics.median(xs), 3)
 
     def part(kind, name):

@@ -11,7 +11,7 @@ updates shared the machine's cores at those costs: `cores / (env_core_s + update
 env step.
 
 `brax`: env-steps/s of the on-device Brax epoch against the same suite stepped from Python
-through the generic trainer, and env-only rates of both (a jitted scan, a Python loop).
+through the generic host loop, and env-only rates of both (a jitted scan, a Python loop).
 """
 
 from __future__ import annotations
@@ -67,14 +67,14 @@ def timed_cores(fn, seconds: float, meter: CoreMeter) -> tuple[int, float, float
     return calls, elapsed, (meter.cpu_seconds() - start_cpu) / elapsed
 
 
-def time_parts(trainer, args, meter: CoreMeter, alone: bool) -> dict:
+def time_parts(parts, args, meter: CoreMeter, alone: bool) -> dict:
     """Through the parts' public interfaces: with `alone`, the env's steps and the learner's
     update each by itself; then the learner's chunks driven by the env loop."""
     import jax
     import numpy as np
 
-    learner, loop, env, out = trainer.learner, trainer.loop, trainer.env, {}
-    trainer.prefill()
+    learner, loop, env, out = parts.learner, parts.loop, parts.ctx.env, {}
+    loop.prefill()
     if alone:
         rng = np.random.default_rng(0)
         out["env"] = timed_cores(lambda: env.step(env.random_actions(rng)), args.seconds, meter)
@@ -85,7 +85,7 @@ def time_parts(trainer, args, meter: CoreMeter, alone: bool) -> dict:
             jax.block_until_ready(m)
 
         out["update"] = timed_cores(run_update, args.seconds, meter)
-        trainer.obs = env.reset()
+        parts.ctx.obs = env.reset()
     loop.parallel_epoch()  # warm-up, and the next epoch's start (acting refreshed)
     out["chunk"] = timed_cores(lambda: learner.train_chunk(loop), args.seconds, meter)
     learner.fetch_updates()  # the last update (overlap), outside the timing
@@ -94,25 +94,22 @@ def time_parts(trainer, args, meter: CoreMeter, alone: bool) -> dict:
 
 def bench_train(args) -> dict:
     """A host-stepped run's parts: the env alone, the learner's update alone, and the chunks of
-    the env loop with and without overlap (one trainer each)."""
+    the env loop with and without overlap (one run's parts each)."""
     import os
 
     from camrl_jax.config import TrainConfig
-    from camrl_jax.train import Trainer
+    from camrl_jax.train import build_parts
 
     cfg = TrainConfig(
         tasks=args.tasks, envs=args.envs, prefill=args.prefill, progress=False, epochs=1000
     )
     meter, rates = CoreMeter(), {}
     for overlap in (True, False):
-        trainer = Trainer(cfg.replace(overlap=overlap))
-        try:
-            num_tasks, utd = trainer.num_tasks, cfg.updates_per_step
-            devices, replay_bytes = trainer.mesh.devices.size, trainer.learner.replay_bytes
-            acting = str(trainer.learner.policies.device)
-            timed = time_parts(trainer, args, meter, alone=overlap)
-        finally:
-            trainer.close()
+        with build_parts(cfg.replace(overlap=overlap)) as parts:
+            num_tasks, utd = parts.ctx.num_tasks, cfg.updates_per_step
+            devices, replay_bytes = parts.ctx.mesh.devices.size, parts.learner.replay_bytes
+            acting = str(parts.learner.policies.device)
+            timed = time_parts(parts, args, meter, alone=overlap)
         if overlap:
             (env_calls, env_s, env_cores), (upd_calls, upd_s, upd_cores) = (
                 timed["env"],
@@ -152,31 +149,31 @@ def bench_train(args) -> dict:
 
 def bench_brax(args) -> dict:
     """The on-device epoch of a Brax suite against the same suite stepped from Python through the
-    generic trainer (`on_device=False`), same config; plus env-only rates of both loops."""
+    generic host loop (`on_device=False`), same config; plus env-only rates of both loops."""
     import jax
     import numpy as np
 
     from camrl_jax.config import TrainConfig
     from camrl_jax.envs.brax import make_brax_env
-    from camrl_jax.train import make_trainer
+    from camrl_jax.train import build_parts
 
     cfg = TrainConfig(
         tasks=args.tasks, algo="sac", prefill=args.prefill, steps_per_epoch=args.steps,
         progress=False, epochs=1000,
     )  # fmt: skip
-    device = make_trainer(cfg, make_brax_env(args.tasks, seed=0))
-    num_tasks = device.env.num_tasks
-    device.prefill()
+    device = build_parts(cfg, make_brax_env(args.tasks, seed=0))
+    num_tasks = device.ctx.num_tasks
+    device.loop.prefill()
     epoch_calls, epoch_s = timed(device.loop.parallel_epoch, args.seconds)
     on_device = epoch_calls * cfg.steps_per_epoch * num_tasks / epoch_s
 
-    host = make_trainer(cfg.replace(on_device=False), make_brax_env(args.tasks, seed=0))
-    host.prefill()
+    host = build_parts(cfg.replace(on_device=False), make_brax_env(args.tasks, seed=0))
+    host.loop.prefill()
     chunk_calls, chunk_s = timed(lambda: host.learner.train_chunk(host.loop), args.seconds)
     host_loop = chunk_calls * cfg.update_every * num_tasks / chunk_s
 
     rng = np.random.default_rng(0)
-    env = host.env
+    env = host.ctx.env
     host_env_calls, host_env_s = timed(lambda: env.step(env.random_actions(rng)), args.seconds)
     step, n = env.device_env.step, 1000
 
@@ -199,7 +196,7 @@ def bench_brax(args) -> dict:
         "tasks": args.tasks,
         "num_tasks": num_tasks,
         "steps_per_epoch": cfg.steps_per_epoch,
-        "devices": device.mesh.devices.size,
+        "devices": device.ctx.mesh.devices.size,
         "on_device_epoch_steps_per_s": round(on_device, 1),
         "host_loop_steps_per_s": round(host_loop, 1),
         "speedup_on_device_vs_host_loop": round(on_device / host_loop, 2),

@@ -61,7 +61,7 @@ def sharded(out: str) -> None:
     from camrl_jax.checkpoint import Checkpointer, abstract
     from camrl_jax.config import CAMRLConfig, ConfigError
     from camrl_jax.sharding import shard_tasks, task_block, task_mesh
-    from camrl_jax.train import NonFiniteError, make_trainer, train
+    from camrl_jax.train import NonFiniteError, build_parts, checkpoint_arrays, run_parts, train
 
     assert len(jax.devices()) == 4, jax.devices()
     out = Path(out)
@@ -69,22 +69,22 @@ def sharded(out: str) -> None:
     runs = {}
     for devices in (4, 1):
         cfg = config("distral", devices=devices, out=str(out / f"distral{devices}"))
-        trainer = make_trainer(cfg, FakeTaskEnv(num_tasks=T))
-        assert trainer.mesh.devices.size == devices
-        trainer.run(Path(cfg.out))
-        assert_split(trainer, devices)
-        runs[devices] = host_leaves(trainer.state), records(Path(cfg.out))
+        parts = build_parts(cfg, FakeTaskEnv(num_tasks=T))
+        assert parts.ctx.mesh.devices.size == devices
+        run_parts(parts, Path(cfg.out))
+        assert_split(parts, devices)
+        runs[devices] = host_leaves(parts.learner.state), records(Path(cfg.out))
         if devices == 4:  # a NaN reward is named with its task when sharded
-            trainer.env = FakeTaskEnv(num_tasks=T, nan_after=0)
+            parts.ctx.env = FakeTaskEnv(num_tasks=T, nan_after=0)
             try:
-                trainer.train_epoch(2)
+                parts.schedule.epoch(2)
             except NonFiniteError as e:
                 assert "non-finite reward in task 'fake-1'" in str(e), e
             else:
                 raise AssertionError("the NaN reward was not detected")
-            trainer.close()
+            parts.close()
         else:
-            reference = trainer  # its arrays' shardings: those of a 1-device run
+            reference = parts  # its arrays' shardings: those of a 1-device run
     assert_same_run(runs[4], runs[1], "distral")
     # The 4-device run resumed on 1 device from its checkpoint after epoch 1 (`devices` is a
     # resumable field): as if killed before checkpoint 2 was written.
@@ -92,7 +92,7 @@ def sharded(out: str) -> None:
     shutil.rmtree(cut / "checkpoints" / "2")
     train(config("distral", devices=1, out=str(cut)), FakeTaskEnv(num_tasks=T))
     with Checkpointer(cut) as checkpointer:
-        arrays, _ = checkpointer.restore(None, abstract(reference.checkpoint_arrays()))
+        arrays, _ = checkpointer.restore(None, abstract(checkpoint_arrays(reference)))
     assert_same_run((host_leaves(arrays["agents"]), records(cut)), runs[1], "resumed distral")
     assert [r["epoch"] for r in records(cut)] == [0, 1]
     reference.close()
@@ -112,13 +112,12 @@ def sharded(out: str) -> None:
     runs = {}
     for devices in (4, 1):
         cfg = config("camrl", devices=devices, overlap=False)
-        trainer = make_trainer(cfg, FakeTaskEnv(num_tasks=T))
-        assert trainer.mesh.devices.size == devices
-        trainer.prefill()
-        epochs = [trainer.train_epoch(epoch) for epoch in range(2)]
-        assert_split(trainer, devices)
-        runs[devices] = host_leaves(trainer.state), epochs
-        trainer.close()
+        with build_parts(cfg, FakeTaskEnv(num_tasks=T)) as parts:
+            assert parts.ctx.mesh.devices.size == devices
+            parts.loop.prefill()
+            epochs = [parts.schedule.epoch(epoch) for epoch in range(2)]
+            assert_split(parts, devices)
+            runs[devices] = host_leaves(parts.learner.state), epochs
     # CAMRL's transfer matrix sums over tasks, in another order when sharded: Adam turns
     # float noise in a near-zero gradient into up to lr-sized steps.
     assert_same_run(runs[4], runs[1], "camrl", atol=1e-4)
@@ -131,20 +130,19 @@ def sharded(out: str) -> None:
     positions = {}
     for overlap in (True, False):
         cfg = config("camrl", devices=4, overlap=overlap, camrl=only)
-        trainer = make_trainer(cfg, FakeTaskEnv(num_tasks=T))
-        trainer.prefill()
-        record = trainer.train_epoch(0)
+        with build_parts(cfg, FakeTaskEnv(num_tasks=T)) as parts:
+            parts.loop.prefill()
+            record = parts.schedule.epoch(0)
         assert record["mode"] == "curriculum"
         positions[overlap] = [(p["task"], p["metrics"]) for p in record["positions"]]
-        trainer.close()
     assert positions[True][0][0] == positions[False][0][0]  # the same first task
     assert positions[True] != positions[False]
     # The default device count: all 4 for stacked agents, 1 for a shared network on the CPU.
     for algo, devices in (("sac", 4), ("mtsac", 1)):
-        trainer = make_trainer(config(algo), FakeTaskEnv(num_tasks=T))
-        assert trainer.mesh.devices.size == devices, (algo, trainer.mesh)
+        mesh = build_parts(config(algo), FakeTaskEnv(num_tasks=T)).ctx.mesh
+        assert mesh.devices.size == devices, (algo, mesh)
     try:
-        make_trainer(config("sac", devices=3), FakeTaskEnv(num_tasks=T))
+        build_parts(config("sac", devices=3), FakeTaskEnv(num_tasks=T))
     except ConfigError as e:
         assert "devices=3 does not divide the 4 tasks" in str(e) and "1, 2, 4" in str(e), e
     else:
@@ -152,11 +150,11 @@ def sharded(out: str) -> None:
     print("ok")
 
 
-def assert_split(trainer, devices: int) -> None:
-    """The replay buffer's `[T, ...]` leaves are split over the trainer's `devices`."""
+def assert_split(parts, devices: int) -> None:
+    """The replay buffer's `[T, ...]` leaves are split over the run's `devices`."""
     import jax
 
-    split = [x for x in jax.tree.leaves(trainer.replay) if x.ndim and x.shape[0] == T]
+    split = [x for x in jax.tree.leaves(parts.learner.replay) if x.ndim and x.shape[0] == T]
     assert split and all(len(x.sharding.device_set) == devices for x in split)
 
 
@@ -183,7 +181,7 @@ def run(out: str, process_id: int | None = None, processes: int = 1, port: int =
 
     if process_id is not None:
         distributed.initialize(f"127.0.0.1:{port}", processes, process_id)
-    from camrl_jax.train import Trainer
+    from camrl_jax.train import build_parts, run_parts
 
     for algo in ALGOS_ACROSS_PROCESSES:
         # CAMRL with OVERLAP=0: a curriculum position overlaps acting and updates only where its
@@ -191,13 +189,12 @@ def run(out: str, process_id: int | None = None, processes: int = 1, port: int =
         overlap = algo != "camrl"
         cfg = config(algo, out=str(Path(out) / algo), epochs=2, overlap=overlap)
         env = FakeTaskEnv(num_tasks=T, tasks=distributed.process_task_slice(T))
-        trainer = Trainer(cfg, env)
-        assert trainer.mesh.devices.size == 2 and trainer.env.num_tasks == T // processes
-        trainer.run(Path(cfg.out))
-        leaves = host_leaves(distributed.fetch(trainer.state))
+        with build_parts(cfg, env) as parts:
+            assert parts.ctx.mesh.devices.size == 2 and parts.ctx.env.num_tasks == T // processes
+            run_parts(parts, Path(cfg.out))
+            leaves = host_leaves(distributed.fetch(parts.learner.state))
         if distributed.is_main():
             np.savez(Path(out) / f"{algo}.npz", *leaves)
-        trainer.close()
     print("ok")
 
 

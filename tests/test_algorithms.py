@@ -23,7 +23,7 @@ from camrl_jax.baselines.softmodule import make_softmodule_networks
 from camrl_jax.baselines.yolor import make_yolor_networks
 from camrl_jax.checkpoint import Checkpointer, abstract
 from camrl_jax.config import ALGOS, ACConfig, ConfigError, validate
-from camrl_jax.train import WALL_CLOCK_FIELDS, make_trainer, train
+from camrl_jax.train import WALL_CLOCK_FIELDS, build_parts, checkpoint_arrays, run_parts, train
 
 BASELINES = tuple(a for a in ALGOS if a not in ("camrl", "sac"))
 # The shared networks of each shared-network baseline, `(act_dim, T, hidden, log_std_range)`:
@@ -81,14 +81,13 @@ def compile_each_program_once(tmp_path_factory):
 @pytest.mark.parametrize("algo", BASELINES)
 def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
     """Two epochs in one go (their records: per-task metrics, env steps) against one epoch, a
-    new process-like trainer, one more epoch; for the shared-network baselines, the first update
+    new process-like run, one more epoch; for the shared-network baselines, the first update
     of the uninterrupted run against the agent's (`assert_first_update_is_the_agents`)."""
     full = tmp_path / "full"
-    trainer = make_trainer(tiny(algo, epochs=2, out=str(full)), FakeTaskEnv())
-    like, initial = abstract(trainer.checkpoint_arrays()), trainer.state
-    first = record_first_update(trainer) if algo in SHARED_NETWORKS else None
-    trainer.run(full)
-    trainer.close()
+    with build_parts(tiny(algo, epochs=2, out=str(full)), FakeTaskEnv()) as parts:
+        like, initial = abstract(checkpoint_arrays(parts)), parts.learner.state
+        first = record_first_update(parts.learner) if algo in SHARED_NETWORKS else None
+        run_parts(parts, full)
     for epoch, record in enumerate(read_metrics(full)):
         assert record["mode"] == "parallel"
         assert record["env_steps"] == (0 if algo == "ac" else 16) + 8 * (epoch + 1)
@@ -109,17 +108,17 @@ def test_resumed_baseline_run_equals_the_uninterrupted_one(tmp_path, algo):
     for x, y in zip(jax.tree.leaves(left), jax.tree.leaves(right)):
         np.testing.assert_array_equal(host(x), host(y))
     if algo in SHARED_NETWORKS:
-        cfg, env = trainer.cfg, trainer.env
+        cfg, env = parts.cfg, parts.ctx.env
         log_std_range = (cfg.sac.log_std_min, cfg.sac.log_std_max)
         networks = SHARED_NETWORKS[algo](env.act_dim, 3, cfg.sac.hidden, log_std_range)
         agent = make_shared_sac(cfg.sac, env.obs_dim, env.act_dim, 3, networks)
         assert_first_update_is_the_agents(cfg, initial, first, agent)
 
 
-def record_first_update(trainer) -> dict:
-    """Wrap the trainer's jitted update call so that its first call is kept: the state and
+def record_first_update(learner) -> dict:
+    """Wrap the learner's jitted update call so that its first call is kept: the state and
     key it got, the replay buffer (a copy: the next insert donates it) and the state it gave."""
-    update, first = trainer.learner._update, {}
+    update, first = learner._update, {}
 
     def recording(state, replay, key):
         new_state, metrics = update(state, replay, key)
@@ -128,19 +127,19 @@ def record_first_update(trainer) -> dict:
             first.update(state=state, replay=replay_copy, key=key, new_state=new_state)
         return new_state, metrics
 
-    trainer.learner._update = recording
+    learner._update = recording
     return first
 
 
 def assert_first_update_is_the_agents(cfg, initial, first: dict, agent) -> None:
-    """The trainer's first update call (after the prefill and the first chunk's insert: on its
+    """The run's first update call (after the prefill and the first chunk's insert: on its
     initial state) equals, bitwise, `agent.make_update(batch_size, update_every *
-    updates_per_step)` called directly on the trainer's initial state and that buffer with the
+    updates_per_step)` called directly on the run's initial state and that buffer with the
     key its seed gives: `fold_in(split(key(seed), 3)[2], 0)` (init, acting and update keys;
     update call 0)."""
     shape = lambda tree: jax.tree.map(lambda x: (x.shape, x.dtype), tree)
     own = jax.eval_shape(functools.partial(agent.init, num_tasks=3), jax.random.key(0))
-    assert shape(initial) == shape(own)  # the trainer built this agent's networks
+    assert shape(initial) == shape(own)  # the run built this agent's networks
     assert cfg.overlap and first["state"] is initial  # (with overlap it is not donated)
     np.testing.assert_array_equal(first["replay"].size, [cfg.prefill + cfg.update_every] * 3)
     key = jax.random.fold_in(jax.random.split(jax.random.key(cfg.seed), 3)[2], 0)
@@ -163,12 +162,12 @@ def host(leaf):
 
 def test_shared_network_agents_replicate_and_stacked_ones_split(tmp_path):
     env = FakeTaskEnv()
-    shared = make_trainer(tiny("mtsac"), env)
-    stacked = make_trainer(tiny("sac"), FakeTaskEnv())
-    assert shared.state.log_alpha.shape == (3,)
-    for leaf in jax.tree.leaves(shared.state.actor_params):
+    shared = build_parts(tiny("mtsac"), env).learner.state
+    stacked = build_parts(tiny("sac"), FakeTaskEnv()).learner.state
+    assert shared.log_alpha.shape == (3,)
+    for leaf in jax.tree.leaves(shared.actor_params):
         assert leaf.sharding.is_fully_replicated
-    for leaf in jax.tree.leaves(stacked.state.actor_params):
+    for leaf in jax.tree.leaves(stacked.actor_params):
         assert leaf.shape[0] == 3
 
 

@@ -12,7 +12,7 @@ from conftest import FakeTaskEnv, task, tiny_train_config
 
 from camrl_jax.camrl.indicator import choose_mode
 from camrl_jax.config import CAMRLConfig, preset
-from camrl_jax.train import Trainer, train
+from camrl_jax.train import build_parts, run_parts, train
 
 
 def camrl_config(**camrl_changes):
@@ -47,14 +47,14 @@ class StepCounter(FakeTaskEnv):
         return counts
 
 
-def deterministic_return(trainer, env, policy, target):
+def deterministic_return(parts, env, policy, target):
     """Task `policy`'s deterministic policy on task `target` of the fake `env` for one episode
     from its start state, stepped here by hand: what mutual evaluation records as `p_ij`."""
-    params = task(trainer.state.actor_params, policy)
-    mask = trainer.state.action_mask[target]
+    params = task(parts.learner.state.actor_params, policy)
+    mask = parts.learner.state.action_mask[target]
     obs, total = env.reset_task(target), 0.0
     for step in range(env.max_episode_steps):
-        action = np.asarray(trainer.schedule.sac.act_deterministic(params, obs, mask))
+        action = np.asarray(parts.schedule.sac.act_deterministic(params, obs, mask))
         result = env.step_task(target, action)
         total, obs = total + float(result.reward), result.obs
         assert bool(result.truncated) == (step == env.max_episode_steps - 1)
@@ -65,36 +65,37 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
     """Three epochs, seed 0: the warm-up epoch, then the mode drawn from `u < I_mul` (SPEC
     sections 2, 3): seed 0's first two draws give a parallel and then a curriculum epoch. With
     the embedding similarity (the critic cosine: the jitted run below, test_curriculum). Then,
-    on the same trainer, a mutual evaluation mid-episode and one task's transitions. The run is
-    jitted, as users' runs and the trainer runs of test_resume.py are: it checks the records
+    on the same parts, a mutual evaluation mid-episode and one task's transitions. The run is
+    jitted, as users' runs and the runs of test_resume.py are: it checks the records
     against values derived by hand, not a jitted function against op by op (the `[eager]` tests
     of test_curriculum.py run CAMRL's functions op by op; this run took 77 s so, jitted 17 s)."""
     cfg = camrl_config(similarity="embedding").replace(out=str(tmp_path / "run"), epochs=3)
     K = cfg.steps_per_epoch
-    trainer = Trainer(cfg, env=StepCounter())
+    parts = build_parts(cfg, env=StepCounter())
+    ctx, schedule = parts.ctx, parts.schedule
     try:
         with jax.disable_jit(False):
-            run_dir = trainer.run(tmp_path / "run")
+            run_dir = run_parts(parts, tmp_path / "run")
         # SPEC section 7: a mutual evaluation restores the evaluated tasks' env state,
         # observations and running episode statistics. After the run (8 + 3 * 2 steps) every
         # task is 2 steps into its 6-step episode; the pairs' episodes run to the time limit.
-        before = (trainer.env.get_state(), trainer.obs.copy(), list(trainer.stats.running))
+        before = (ctx.env.get_state(), ctx.obs.copy(), list(ctx.stats.running))
         assert before[0]["t"] == [2, 2, 2]  # mid-episode: a missing restore would show
-        record = trainer.schedule.mutual_evaluation()
+        record = schedule.mutual_evaluation()
         assert record["mutual_eval_steps"] == 3 * 2 * 6  # every episode ran to its time limit
-        state, obs, running = trainer.env.get_state(), trainer.obs, list(trainer.stats.running)
+        state, obs, running = ctx.env.get_state(), ctx.obs, list(ctx.stats.running)
         assert state["obs"] == before[0]["obs"] and state["t"] == before[0]["t"]
         np.testing.assert_array_equal(obs, before[1])
         assert running == before[2]
         # one task's transitions (3 steps, before its time limit) chain obs to next_obs, and
         # its current observation moves on
-        batch = trainer.schedule.positions.collect_task(1, 3, trainer.schedule.task.act)
+        batch = schedule.positions.collect_task(1, 3, schedule.task.act)
         assert batch.obs.shape == (3, 5) and batch.action.shape == (3, 2)
         np.testing.assert_allclose(batch.next_obs[:-1], batch.obs[1:])
         assert not np.allclose(batch.obs[0], batch.obs[1])
-        np.testing.assert_allclose(trainer.obs[1], batch.next_obs[-1])
+        np.testing.assert_allclose(ctx.obs[1], batch.next_obs[-1])
     finally:
-        trainer.close()
+        parts.close()
     records = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
     # the mode: no draw in the warm-up epoch, then one draw u per epoch from the mode RNG
     draws = np.random.default_rng([cfg.seed, 1])
@@ -144,10 +145,10 @@ def test_end_to_end_modes_indicator_mutual_evaluation_and_a_feasible_b(tmp_path)
     env = FakeTaskEnv()
     for i, j in last["mutual_pairs"]:
         for policy, target in ((i, j), (j, i)):
-            by_hand = deterministic_return(trainer, env, policy, target)
+            by_hand = deterministic_return(parts, env, policy, target)
             assert performance[policy, target] == pytest.approx(by_hand, rel=1e-5)
             # its own policy does differently on that task: the policy index matters
-            own = deterministic_return(trainer, env, target, target)
+            own = deterministic_return(parts, env, target, target)
             assert own != pytest.approx(by_hand, rel=1e-5)
 
 
@@ -159,9 +160,9 @@ def test_presets_and_their_errors():
 
 
 def test_prior_mt10_needs_its_tasks(tmp_path, monkeypatch):
-    """Refused before the networks are built, and by `train` before the envs are."""
+    """Refused when the parts are built, and by `train` before the envs are."""
     with pytest.raises(ValueError, match="prior 'mt10' has no rank for task"):
-        Trainer(camrl_config(prior="mt10"), env=FakeTaskEnv())
+        build_parts(camrl_config(prior="mt10"), env=FakeTaskEnv())
     cfg = camrl_config(prior="mt10").replace(tasks="cheetah-vel", out=str(tmp_path / "run"))
     monkeypatch.setattr("camrl_jax.train.RunContext", lambda *a, **k: pytest.fail("envs built"))
     with pytest.raises(ValueError, match=r"prior 'mt10' has no rank for task.*cheetah-vel-0"):
@@ -173,11 +174,11 @@ def test_position_step_compiles_once_over_a_real_run():
     epochs with mutual evaluations keep one compilation of the position step (its inputs keep
     their shapes and shardings)."""
     with jax.disable_jit(False):
-        trainer = Trainer(camrl_config(always_curriculum=True), env=FakeTaskEnv())
-        trainer.prefill()
+        parts = build_parts(camrl_config(always_curriculum=True), env=FakeTaskEnv())
+        parts.loop.prefill()
         for epoch in range(3):
-            trainer.train_epoch(epoch)
-        position = trainer.schedule._position
+            parts.schedule.epoch(epoch)
+        position = parts.schedule._position
         assert position.trace_counter.n == 1 and position._cache_size() == 1
 
 

@@ -263,8 +263,8 @@ def test_async_matches_sync_and_builds_cleanly(ale: object) -> None:
 
 def test_observations_are_the_pixels_the_first_conv_reads(ale: object) -> None:
     """The compact observation is exactly `frame[rows][:, cols]` of the game's RGB frame."""
+    from camrl_jax.conv_layout import first_conv_pixels
     from camrl_jax.envs.atari import FRAME_SHAPE, _make_raw_game, make_game
-    from camrl_jax.nets import first_conv_pixels
 
     raw = _make_raw_game("ALE/Kangaroo-v5", 5)
     compact = make_game("ALE/Kangaroo-v5", seed=7, max_episode_steps=5)

@@ -39,7 +39,7 @@ from camrl_jax.envs.brax import (
     make_device_env,
 )
 from camrl_jax.envs.registry import ANT_DIR_TASKS, CHEETAH_VEL_TASKS
-from camrl_jax.train import make_trainer
+from camrl_jax.train import build_parts
 
 DIMS = {"cheetah-vel": (10, 17, 6), "ant-dir": (8, 27, 8)}  # T, obs_dim, act_dim
 SHORT = 3  # episode length of the stepping tests: the time limit comes after 3 steps
@@ -344,9 +344,9 @@ def test_brax_suites_train_on_device_by_default():
     over the task mesh. That brax's step runs as the loop's `lax.scan` body is checked by the
     shape test above."""
     env = make_brax_env("cheetah-vel", seed=0, episode_length=3)
-    trainer = make_trainer(tiny_train_config(algo="sac"), env)
-    assert (trainer.loop.kind, trainer.schedule.kind) == ("device", "parallel")
-    split = NamedSharding(trainer.mesh, PartitionSpec("tasks"))
-    leaves = jax.tree.leaves(trainer.env.env_state)
+    parts = build_parts(tiny_train_config(algo="sac"), env)
+    assert (parts.loop.kind, parts.schedule.kind) == ("device", "parallel")
+    split = NamedSharding(parts.ctx.mesh, PartitionSpec("tasks"))
+    leaves = jax.tree.leaves(parts.ctx.env.env_state)
     assert len(leaves) > 4 and all(x.sharding == split for x in leaves)
-    assert make_trainer(tiny_train_config(algo="sac", on_device=False), env).loop.kind == "host"
+    assert build_parts(tiny_train_config(algo="sac", on_device=False), env).loop.kind == "host"

@@ -1,5 +1,5 @@
 """Evaluation (SPEC section 12): `camrl_jax.evaluate.evaluate` against hand-counted episodes,
-and the trainer's evaluations, which never touch the training episodes or the replay buffer;
+and the run's evaluations, which never touch the training episodes or the replay buffer;
 the `eval_every` schedule; a NaN or inf in an evaluation or in CAMRL's mutual evaluation stops
 the run (`NonFiniteError`, exit 1 from `experiments/run.py`); and an episode cut short by a
 crashed env worker is discarded, not averaged in."""
@@ -22,7 +22,7 @@ from camrl_jax.config import CAMRLConfig
 from camrl_jax.envs.base import StepResult, TaskEnv
 from camrl_jax.envs.gym_vector import GymVectorTaskEnv, make_vector_env
 from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, evaluate
-from camrl_jax.train import WALL_CLOCK_FIELDS, NonFiniteError, Trainer, train
+from camrl_jax.train import WALL_CLOCK_FIELDS, NonFiniteError, RunParts, build_parts, train
 
 ZERO_POLICY = lambda obs: np.zeros((len(obs), 1), np.float32)
 
@@ -226,7 +226,7 @@ class _CrasherTaskEnv(GymVectorTaskEnv):
 def test_a_crashed_gym_worker_is_seen_by_the_evaluation_and_still_reported(capsys):
     """The real restart path (`GymVectorTaskEnv`, sync): task 1's env raises on its 2nd step;
     its partial episode (return 1, no success) is discarded, and the restart stays queued for
-    the trainer's `events.log` (`worker_restart_counts` consumes nothing)."""
+    the run's `events.log` (`worker_restart_counts` consumes nothing)."""
     crashes = [[0], [1]]
     fns = [lambda c=c: gym.wrappers.TimeLimit(_Crasher(c), 3) for c in crashes]
     env = _CrasherTaskEnv(make_vector_env(fns, "sync"), ("c0", "c1"), max_episode_steps=3)
@@ -241,27 +241,28 @@ def test_a_crashed_gym_worker_is_seen_by_the_evaluation_and_still_reported(capsy
         env.close()
 
 
-def state_of(trainer: Trainer) -> dict:
+def state_of(parts: RunParts) -> dict:
     """Everything of the training episodes and the replay buffer, as host arrays."""
+    ctx = parts.ctx
     return {
-        "env": trainer.env.get_state(),
-        "obs": np.array(trainer.obs),
-        "running": trainer.stats.running.copy(),
-        "succeeded": trainer.stats.succeeded.copy(),
-        "finished": [list(r) for r in trainer.stats.returns],
-        "replay": [np.array(x) for x in jax.tree.leaves(trainer.replay)],
-        "counters": (trainer.ctx.env_steps, trainer.ctx.act_calls, trainer.ctx.update_calls),
+        "env": ctx.env.get_state(),
+        "obs": np.array(ctx.obs),
+        "running": ctx.stats.running.copy(),
+        "succeeded": ctx.stats.succeeded.copy(),
+        "finished": [list(r) for r in ctx.stats.returns],
+        "replay": [np.array(x) for x in jax.tree.leaves(parts.learner.replay)],
+        "counters": (ctx.env_steps, ctx.act_calls, ctx.update_calls),
     }
 
 
 def test_an_evaluation_leaves_the_training_episodes_and_the_replay_buffer_alone():
-    trainer = Trainer(tiny_train_config(), env=FakeTaskEnv(horizon=5))
-    trainer.prefill()  # 16 steps: every task is 1 step into its 4th episode
-    before = state_of(trainer)
+    parts = build_parts(tiny_train_config(), env=FakeTaskEnv(horizon=5))
+    parts.loop.prefill()  # 16 steps: every task is 1 step into its 4th episode
+    before = state_of(parts)
     assert before["env"]["t"] == [1, 1, 1] and before["running"].any()
-    returns, success = trainer.evaluate(2)
+    returns, success = parts.loop.evaluate(2)
     assert returns.shape == success.shape == (3,) and np.isfinite(returns).all()
-    after = state_of(trainer)
+    after = state_of(parts)
     assert after.keys() == before.keys()
     for key in before:
         if key == "replay":
@@ -311,7 +312,7 @@ def test_the_evaluation_schedule_is_every_eval_every_epochs_and_after_the_last(t
 
 class EvalNaNEnv(FakeTaskEnv):
     """`FakeTaskEnv` whose rewards are NaN only inside `evaluation()`: of task 1 in `step`
-    (the trainer's evaluation) if `in_step`, of every task in `step_task` (mutual evaluation)
+    (the run's evaluation) if `in_step`, of every task in `step_task` (mutual evaluation)
     if `in_step_task`. Training never sees one."""
 
     def __init__(self, in_step=False, in_step_task=False, **kw):
@@ -405,8 +406,8 @@ class CrashingFakeEnv(FakeTaskEnv):
 def test_a_mutual_evaluation_episode_cut_short_by_a_crash_is_run_again():
     env = CrashingFakeEnv(horizon=4)
     config = camrl_config(Path("unused"), mutual_episodes=2, mutual_horizon=10)
-    trainer = Trainer(config, env=env)
-    act, positions = trainer.schedule._act_deterministic, trainer.schedule.positions
+    schedule = build_parts(config, env=env).schedule
+    act, positions = schedule._act_deterministic, schedule.positions
     p, steps = positions.policies_on_tasks([(0, 2)], act)[0]  # deterministic: all episodes alike
     assert steps == 2 * 4
     env.crash_in = 2  # the 2nd step of the first episode
@@ -439,9 +440,9 @@ def test_mutual_evaluation_steps_the_tasks_together_and_measures_what_one_by_one
     results = {}
     for together in (False, True):
         env = TogetherFakeEnv(horizon=4) if together else CrashingFakeEnv(horizon=4)
-        trainer = Trainer(config, env=env)
-        act, positions = trainer.schedule._act_deterministic, trainer.schedule.positions
-        with trainer.loop.keep_training():
+        parts = build_parts(config, env=env)
+        act, positions = parts.schedule._act_deterministic, parts.schedule.positions
+        with parts.loop.keep_training():
             results[together] = positions.policies_on_tasks(directions, act)
             env.crash_in = 3
             results[together, "crash"] = positions.policies_on_tasks(directions, act)
@@ -484,14 +485,14 @@ def test_a_nan_reward_in_the_on_device_evaluation_stops_the_run():
     from fake_device_env import fake_device_task_env
 
     with jax.disable_jit(False):
-        trainer = Trainer(tiny_train_config(), fake_device_task_env())
-        assert trainer.loop.kind == "device"
-        step = trainer.loop.device_env.step
+        loop = build_parts(tiny_train_config(), fake_device_task_env()).loop
+        assert loop.kind == "device"
+        step = loop.device_env.step
 
         def nan_step(state, action):
             state, out = step(state, action)
             return state, out._replace(reward=out.reward.at[1].set(jnp.nan))
 
-        trainer.loop.device_env = trainer.loop.device_env._replace(step=nan_step)
+        loop.device_env = loop.device_env._replace(step=nan_step)
         with pytest.raises(NonFiniteError, match=r"reward in task 'fake-1' during evaluation \("):
-            trainer.evaluate(1)
+            loop.evaluate(1)

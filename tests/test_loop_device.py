@@ -4,7 +4,7 @@ same parameters out.
 The equality tests run on `fake_device_env` (a tiny pure-JAX `DeviceEnv` behind `BraxTaskEnv`,
 3-step episodes and task 0 terminating, so auto-resets happen inside an epoch): the on-device
 code is the same for any pure `device_env`, and this one costs neither Brax's compilation nor
-its eager steps (~10 s each). The real-Brax check of the trainer choice is in
+its eager steps (~10 s each). The real-Brax check of the loop choice is in
 tests/test_envs_brax.py, with the other tests that compile Brax.
 """
 
@@ -23,7 +23,7 @@ from fake_device_env import fake_device_task_env
 
 from camrl_jax.checkpoint import Checkpointer, abstract
 from camrl_jax.config import CAMRLConfig
-from camrl_jax.train import WALL_CLOCK_FIELDS, Trainer, make_trainer, train
+from camrl_jax.train import WALL_CLOCK_FIELDS, build_parts, checkpoint_arrays, train
 
 
 @pytest.fixture(autouse=True)
@@ -70,70 +70,71 @@ def host_copy(x) -> np.ndarray:
 
 
 def pair(config):
-    """A host-driven and an on-device trainer of `config`; the host one starts from the device
-    one's prefilled buffer and env state (their prefills draw random actions differently)."""
-    device = Trainer(config, fake_device_task_env())
-    host = Trainer(config.replace(on_device=False), fake_device_task_env())
+    """The parts of a host-driven and an on-device run of `config`; the host one starts from the
+    device one's prefilled buffer and env state (their prefills draw random actions differently)."""
+    device = build_parts(config, fake_device_task_env())
+    host = build_parts(config.replace(on_device=False), fake_device_task_env())
     assert (host.loop.kind, device.loop.kind) == ("host", "device")
-    device.prefill()
-    host.replay = jax.tree.map(lambda x: x.copy(), device.replay)
-    host.env.env_state = jax.tree.map(lambda x: x.copy(), device.env.env_state)
-    host.env._key = device.env._key
-    host.obs = np.array(host.env.env_state.obs)
+    device.loop.prefill()
+    host.learner.replay = jax.tree.map(lambda x: x.copy(), device.learner.replay)
+    host.ctx.env.env_state = jax.tree.map(lambda x: x.copy(), device.ctx.env.env_state)
+    host.ctx.env._key = device.ctx.env._key
+    host.ctx.obs = np.array(host.ctx.env.env_state.obs)
     host.ctx.env_steps = device.ctx.env_steps
-    host.ctx.stats = copy.deepcopy(device.stats)  # the episodes running since the prefill
+    host.ctx.stats = copy.deepcopy(device.ctx.stats)  # the episodes running since the prefill
     return host, device
 
 
 def test_on_device_parallel_epoch_equals_the_host_driven_epoch():
     # The on-device epoch acts with the newest parameters, as the host loop without overlap.
     host, device = pair(cfg(algo="sac"))
-    rec_host, rec_device = host.train_epoch(0), device.train_epoch(0)
+    rec_host, rec_device = host.schedule.epoch(0), device.schedule.epoch(0)
     # the epoch (rows 16..23) crossed episode ends: task 0 terminated, tasks 1, 2 truncated
-    data = device.replay.data
+    data = device.learner.replay.data
     assert data.terminal[0, 16:24].any() and not data.terminal[1:, 16:24].any()
     assert (data.obs[1:, 17:24] != data.next_obs[1:, 16:23]).any(-1).any(-1).all()
-    assert_close(host.state, device.state)
-    assert_close(host.replay, device.replay)
-    assert_close(host.env.env_state.obs, device.env.env_state.obs)
+    assert_close(host.learner.state, device.learner.state)
+    assert_close(host.learner.replay, device.learner.replay)
+    assert_close(host.ctx.env.env_state.obs, device.ctx.env.env_state.obs)
     np.testing.assert_allclose(rec_host["critic_loss"], rec_device["critic_loss"], rtol=2e-4)
     np.testing.assert_allclose(rec_host["train_return"], rec_device["train_return"], rtol=2e-4)
-    counters = lambda trainer: (trainer.ctx.act_calls, trainer.ctx.update_calls)
+    counters = lambda parts: (parts.ctx.act_calls, parts.ctx.update_calls)
     assert counters(host) == counters(device)
 
 
 def test_on_device_curriculum_epoch_equals_the_host_driven_epoch():
     host, device = pair(cfg(algo="camrl"))
-    rec_host, rec_device = host.train_epoch(0), device.train_epoch(0)
+    rec_host, rec_device = host.schedule.epoch(0), device.schedule.epoch(0)
     assert rec_host["mode"] == rec_device["mode"] == "curriculum"
     assert rec_host["order"] == rec_device["order"]
-    assert_close(host.state, device.state)
-    assert_close(host.replay, device.replay)
+    assert_close(host.learner.state, device.learner.state)
+    assert_close(host.learner.replay, device.learner.replay)
     np.testing.assert_allclose(rec_host["train_return"], rec_device["train_return"], rtol=2e-4)
 
 
 def test_pure_jax_envs_train_on_device_by_default():
     env = fake_device_task_env()
-    kinds = lambda trainer: (trainer.loop.kind, trainer.schedule.kind)
-    assert kinds(make_trainer(cfg(algo="sac"), env)) == ("device", "parallel")
-    assert kinds(make_trainer(cfg(algo="camrl"), env)) == ("device", "camrl")
-    assert kinds(make_trainer(cfg(algo="camrl", on_device=False), env)) == ("host", "camrl")
+    kinds = lambda parts: (parts.loop.kind, parts.schedule.kind)
+    assert kinds(build_parts(cfg(algo="sac"), env)) == ("device", "parallel")
+    assert kinds(build_parts(cfg(algo="camrl"), env)) == ("device", "camrl")
+    assert kinds(build_parts(cfg(algo="camrl", on_device=False), env)) == ("host", "camrl")
 
 
 def test_on_device_evaluation_equals_the_host_evaluation_and_leaves_training_alone():
     host, device = pair(cfg(algo="sac"))
-    key, state = device.env._key, jax.tree.map(host_copy, device.env.env_state)
-    on_device = device.evaluate(2)
-    on_host = host.evaluate(2)
+    key, state = device.ctx.env._key, jax.tree.map(host_copy, device.ctx.env.env_state)
+    on_device = device.loop.evaluate(2)
+    on_host = host.loop.evaluate(2)
     for a, b in zip(on_device, on_host):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
     assert on_device[0].shape == (3,) and np.isfinite(on_device[0]).all()
     # the training episodes continue where they were, with the same reset key
-    np.testing.assert_array_equal(jax.random.key_data(device.env._key), jax.random.key_data(key))
-    for x, y in zip(jax.tree.leaves(device.env.env_state), jax.tree.leaves(state)):
+    key_data = jax.random.key_data
+    np.testing.assert_array_equal(key_data(device.ctx.env._key), key_data(key))
+    for x, y in zip(jax.tree.leaves(device.ctx.env.env_state), jax.tree.leaves(state)):
         np.testing.assert_array_equal(host_copy(x), y)
-    np.testing.assert_array_equal(jax.random.key_data(host.env._key), jax.random.key_data(key))
-    np.testing.assert_allclose(host.obs, state.obs, rtol=1e-6)
+    np.testing.assert_array_equal(jax.random.key_data(host.ctx.env._key), jax.random.key_data(key))
+    np.testing.assert_allclose(host.ctx.obs, state.obs, rtol=1e-6)
 
 
 def records(run_dir) -> list[dict]:
@@ -146,9 +147,9 @@ def records(run_dir) -> list[dict]:
 
 def final_arrays(run_dir, config) -> dict:
     """The arrays of the run's last checkpoint, as numpy."""
-    trainer = make_trainer(config, fake_device_task_env())
+    parts = build_parts(config, fake_device_task_env())
     with Checkpointer(run_dir) as checkpointer:
-        arrays, _ = checkpointer.restore(None, abstract(trainer.checkpoint_arrays()))
+        arrays, _ = checkpointer.restore(None, abstract(checkpoint_arrays(parts)))
     return jax.tree.map(np.asarray, arrays)
 
 

@@ -1,4 +1,4 @@
-"""Checkpoints and resume of a training run (`camrl_jax.train.Trainer.run`).
+"""Checkpoints and resume of a training run (`camrl_jax.train.train`).
 
 A run resumed from a checkpoint must equal the uninterrupted run record for record
 (`metrics.jsonl` without its wall-clock fields) with bitwise-equal final parameters; a run
@@ -39,7 +39,7 @@ from camrl_jax.checkpoint import (
 from camrl_jax.config import CAMRLConfig, ConfigError
 from camrl_jax.envs.base import TaskEnv
 from camrl_jax.run_dir import RUN_MARKER, keep_metrics_before
-from camrl_jax.train import WALL_CLOCK_FIELDS, make_trainer, train
+from camrl_jax.train import WALL_CLOCK_FIELDS, build_parts, checkpoint_arrays, train
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "experiments"))
@@ -70,13 +70,10 @@ def records(run_dir: Path) -> list[dict]:
 
 
 def final_arrays(run_dirs, cfg, env=None) -> list[dict]:
-    """The arrays of each run's last checkpoint, as numpy, restored like those of one trainer of
+    """The arrays of each run's last checkpoint, as numpy, restored like those of the parts of
     `cfg` (on `env`: a FakeTaskEnv by default; False builds the config's own)."""
-    trainer = make_trainer(cfg, fake_env() if env is None else (env or None))
-    try:
-        like = abstract(trainer.checkpoint_arrays())
-    finally:
-        trainer.close()
+    with build_parts(cfg, fake_env() if env is None else (env or None)) as parts:
+        like = abstract(checkpoint_arrays(parts))
     return [saved_arrays(run_dir, like) for run_dir in run_dirs]
 
 
@@ -378,8 +375,8 @@ def test_interrupted_and_killed_run_resumes_exactly(tmp_path):
     last = records(whole)[-1]  # a real Meta-World evaluation: 500 steps of the policy
     assert len(last["eval_return"]) == 1 and last["eval_success"][0] in (0.0, 1.0)
     assert np.isfinite(last["eval_return"][0]) and "reach-v3" in (whole / "results.md").read_text()
-    # The arrays' shapes from a trainer of the run's config on an env of mt1's dimensions
+    # The arrays' shapes from the parts of the run's config on an env of mt1's dimensions
     # (building Meta-World here would cost seconds and change nothing).
-    trainer = make_trainer(run.parse_args(FLAGS)[1], FakeTaskEnv(1, obs_dim=39, act_dim=4))
-    like = abstract(trainer.checkpoint_arrays())
+    parts = build_parts(run.parse_args(FLAGS)[1], FakeTaskEnv(1, obs_dim=39, act_dim=4))
+    like = abstract(checkpoint_arrays(parts))
     assert_bitwise_equal(*(saved_arrays(d, like) for d in (whole, run_dir)))

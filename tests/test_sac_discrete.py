@@ -14,7 +14,8 @@ from test_shared_sac import random_params, random_state
 
 from camrl_jax import replay as rb
 from camrl_jax.config import SACConfig
-from camrl_jax.nets import ConvTorso, first_conv_pixels, make_networks, masked_log_softmax
+from camrl_jax.conv_layout import first_conv_pixels
+from camrl_jax.nets import ConvTorso, make_networks, masked_log_softmax
 from camrl_jax.sac import make_multitask_step, make_sac
 
 pytestmark = pytest.mark.pure

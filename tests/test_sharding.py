@@ -22,7 +22,7 @@ from multidevice import ALGOS_ACROSS_PROCESSES
 from camrl_jax import distributed
 from camrl_jax.config import ConfigError
 from camrl_jax.sharding import task_mesh
-from camrl_jax.train import WALL_CLOCK_FIELDS, Trainer
+from camrl_jax.train import WALL_CLOCK_FIELDS, build_parts
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "tests" / "multidevice.py"
@@ -112,7 +112,7 @@ def test_device_counts_that_do_not_fit_are_refused():
     with pytest.raises(ConfigError, match=f"devices={n + 1}, but there are only {n} cpu devices"):
         task_mesh(4, n + 1)
     with pytest.raises(ConfigError, match="invalid devices=-1"):
-        Trainer(tiny_train_config(devices=-1), FakeTaskEnv())
+        build_parts(tiny_train_config(devices=-1), FakeTaskEnv())
     assert task_mesh(3, 1).devices.size == 1
 
 
@@ -157,16 +157,17 @@ def test_overlap_acts_with_the_parameters_before_the_latest_update(overlap):
     """With overlap a chunk acts with the policy from before the update still running, and
     returns the previous update's metrics; without, it acts with the newest policy."""
     cfg = tiny_train_config(algo="sac", overlap=overlap, update_every=1, prefill=8)
-    trainer = Trainer(cfg, FakeTaskEnv())  # one update per chunk: run op by op
-    trainer.prefill()
-    view = trainer.agent.acting_view
-    before = jax.device_get(view(trainer.state))
-    first = trainer.learner.train_chunk(trainer.loop)
-    after_first = jax.device_get(view(trainer.state))
-    _assert_same(trainer.learner.policies.acting, before if overlap else after_first)
+    parts = build_parts(cfg, FakeTaskEnv())  # one update per chunk: run op by op
+    learner, loop = parts.learner, parts.loop
+    loop.prefill()
+    view = learner.agent.acting_view
+    before = jax.device_get(view(learner.state))
+    first = learner.train_chunk(loop)
+    after_first = jax.device_get(view(learner.state))
+    _assert_same(learner.policies.acting, before if overlap else after_first)
     assert (first is None) == overlap
-    second = trainer.learner.train_chunk(trainer.loop)
-    _assert_same(trainer.learner.policies.acting, after_first if overlap else view(trainer.state))
+    second = learner.train_chunk(loop)
+    _assert_same(learner.policies.acting, after_first if overlap else view(learner.state))
     assert second["critic_loss"].shape == (3,)
-    last = trainer.learner.fetch_updates()  # the second update's metrics, if still pending
-    assert (last is not None) == overlap and trainer.learner.fetch_updates() is None
+    last = learner.fetch_updates()  # the second update's metrics, if still pending
+    assert (last is not None) == overlap and learner.fetch_updates() is None

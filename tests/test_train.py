@@ -1,4 +1,4 @@
-"""Trainer: run directory contents, truncation handling, determinism, NaN detection.
+"""`train`: run directory contents, truncation handling, determinism, NaN detection.
 
 Run op by op (JAX_DISABLE_JIT=1), so the runs are short (`short`): epochs of 2 steps, one update
 call of 2 updates each.
@@ -16,7 +16,7 @@ from conftest import FakeTaskEnv, tiny_train_config
 
 from camrl_jax.checkpoint import Checkpointer
 from camrl_jax.config import MAX_REPLAY_PER_TASK, CAMRLConfig, replay_capacity_for
-from camrl_jax.train import NonFiniteError, Trainer, train
+from camrl_jax.train import NonFiniteError, build_parts, train
 
 
 def short(**changes):
@@ -100,23 +100,23 @@ def test_finished_run_directory_is_resumed_not_overwritten(tmp_path):
 
 def test_truncated_steps_are_stored_as_non_terminal_with_the_final_obs():
     env = FakeTaskEnv(horizon=3)
-    trainer = Trainer(tiny_train_config(), env=env)
-    batch = trainer.loop.collect(4, random=True)
+    parts = build_parts(tiny_train_config(), env=env)
+    batch = parts.loop.collect(4, random=True)
     assert batch.obs.shape == (3, 4, 5) and batch.terminal.shape == (3, 4)
     np.testing.assert_array_equal(batch.terminal, 0.0)
     # step 3 truncated: its next_obs is the final state, the following obs is the reset state
     assert not np.allclose(batch.next_obs[:, 2], batch.obs[:, 3])
     np.testing.assert_allclose(batch.obs[:, 3], env._start)
     np.testing.assert_allclose(batch.next_obs[:, 1], batch.obs[:, 2])
-    assert all(len(r) == 1 for r in trainer.stats.returns)
+    assert all(len(r) == 1 for r in parts.ctx.stats.returns)
 
 
 def test_same_seed_gives_identical_parameters():
     def params(seed):
-        trainer = Trainer(short(seed=seed), env=FakeTaskEnv())
-        trainer.prefill()
-        trainer.train_epoch()
-        return jax.device_get(trainer.state.actor_params)
+        parts = build_parts(short(seed=seed), env=FakeTaskEnv())
+        parts.loop.prefill()
+        parts.schedule.epoch(0)
+        return jax.device_get(parts.learner.state.actor_params)
 
     a, b, c = params(0), params(0), params(1)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
@@ -163,7 +163,7 @@ def test_default_replay_capacity_stays_under_the_memory_budget():
 
 def test_checkpoint_cadence():
     """After the first epoch; then every `ckpt_every` epochs, or (0) once `CKPT_SECONDS` have
-    passed since the last save (the last epoch always saves, in `Trainer._train`)."""
+    passed since the last save (the last epoch always saves, in `train.run_epochs`)."""
     from camrl_jax.train import CKPT_SECONDS, checkpoint_due
 
     assert checkpoint_due(0, 0, 0.0) and checkpoint_due(0, 5, 0.0)
@@ -173,7 +173,7 @@ def test_checkpoint_cadence():
 
 
 def test_a_part_that_fails_to_build_closes_the_environments():
-    """`Trainer` owns the environments: a part's constructor error (here CAMRL's schedule: the
+    """`build_parts` owns the environments: a part's constructor error (here CAMRL's schedule: the
     mt10 prior has no rank for the fake tasks) closes them before it propagates."""
 
     class Closing(FakeTaskEnv):
@@ -185,5 +185,5 @@ def test_a_part_that_fails_to_build_closes_the_environments():
     env = Closing()
     cfg = tiny_train_config(algo="camrl", camrl=CAMRLConfig(prior="mt10"))
     with pytest.raises(ValueError, match="prior 'mt10' has no rank for task"):
-        Trainer(cfg, env)
+        build_parts(cfg, env)
     assert env.closed

@@ -43,7 +43,7 @@ from camrl_jax.nets import (
     sample_tanh_gaussian,
     tanh_gaussian_log_prob,
 )
-from camrl_jax.optim import gradient_step, sampled_update, scan_updates
+from camrl_jax.optim import gradient_step, sampled_update, scan_updates, stepped_state
 from camrl_jax.sac import make_optimiser, stack_task_states
 from camrl_jax.sharding import replicate, shard_tasks
 
@@ -255,15 +255,8 @@ def make_distral_functions(
             critic_params, pi0_params, batch.obs, k_actor, state.action_mask, has_aux=True,
         )  # fmt: skip
 
-        new_state = state.replace(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=optax.incremental_update(
-                critic_params, state.target_critic_params, sac_cfg.tau
-            ),
-            actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state,
-            steps=state.steps + 1,
+        new_state = stepped_state(
+            state, sac_cfg.tau, (actor_params, actor_opt_state), (critic_params, critic_opt_state)
         )
         kl, entropy = kl_and_entropy(terms)
         metrics = {

@@ -45,7 +45,7 @@ from camrl_jax.agent import POLICY_FIELDS, Agent, keep_fields
 from camrl_jax.baselines.networks import SharedNetworks
 from camrl_jax.config import SACConfig
 from camrl_jax.nets import masked_log_softmax, sample_tanh_gaussian
-from camrl_jax.optim import opt_step, sampled_update, scan_updates
+from camrl_jax.optim import opt_step, sampled_update, scan_updates, stepped_state
 from camrl_jax.sac import make_optimiser
 from camrl_jax.sharding import replicate
 
@@ -283,16 +283,12 @@ def make_shared_sac_functions(
         )
         log_alpha, alpha_opt_state = opt_step(adam, state.log_alpha, state.alpha_opt_state, t_grads)
 
-        target = optax.incremental_update(critic_params, state.target_critic_params, cfg.tau)
-        new_state = state.replace(
-            actor_params=actor_params,
-            critic_params=critic_params,
-            target_critic_params=target,
-            log_alpha=log_alpha,
-            actor_opt_state=actor_opt_state,
-            critic_opt_state=critic_opt_state,
-            alpha_opt_state=alpha_opt_state,
-            steps=state.steps + 1,
+        new_state = stepped_state(
+            state,
+            cfg.tau,
+            (actor_params, actor_opt_state),
+            (critic_params, critic_opt_state),
+            (log_alpha, alpha_opt_state),
         )
         metrics = {
             "critic_loss": c_losses,

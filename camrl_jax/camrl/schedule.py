@@ -74,7 +74,7 @@ class CAMRLSchedule:
         )
         self.sac = sac = make_sac(None)
         task_sac = make_sac(make_regulariser(c))
-        num_updates = cfg.update_every * cfg.updates_per_step
+        num_updates = ctx.updates_per_call
         basis_states = c.transfer_space == "policy"  # Omega on every task's replay states
         self._position = make_position_step(c, has_prior=bool(c.prior))
         self.task = TaskTraining(

@@ -7,7 +7,7 @@ built. One gymnasium vector env (`camrl_jax.envs.gym_vector`, SAME_STEP autorese
 
 - observation: the RGB frame, 210x160x3 uint8, reduced in the worker to the pixels the paper's
   first convolution reads (kernel (3, 4), stride (12, 16): the 3x4 corner of every 12x16 block,
-  `camrl_jax.nets.first_conv_pixels`), a 54x40x3 image flattened (row-major H, W, C) to
+  `camrl_jax.conv_layout.first_conv_pixels`), a 54x40x3 image flattened (row-major H, W, C) to
   ``obs_dim = 6480``, ``obs_dtype = uint8``; the network's first conv then strides by its kernel
   and computes exactly what it computes on the full frame (``image_prestrided``), at 1/16 of the
   memory in replay and of the traffic from the workers; no grayscale, resizing or frame stacking
@@ -33,10 +33,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from camrl_jax.conv_layout import first_conv_pixels
 from camrl_jax.envs.base import MissingDependencyError, check_vector_strategy
 from camrl_jax.envs.gym_vector import GymVectorTaskEnv, make_vector_env
 from camrl_jax.envs.registry import canonical_name, get_task_set
-from camrl_jax.nets import first_conv_pixels
 
 FRAME_SHAPE: tuple[int, int, int] = (210, 160, 3)  # ALE's RGB frame
 IMAGE_SHAPE: tuple[int, int, int] = (54, 40, 3)  # the pixels the first conv reads

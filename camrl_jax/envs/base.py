@@ -67,7 +67,7 @@ class TaskEnv(abc.ABC):
     ``obs_dtype`` is the dtype observations come in (float32, or uint8 for Atari frames, which are
     flattened to ``[obs_dim]`` and stored as uint8 in replay; ``image_shape`` then gives their
     (H, W, C) layout, for the conv torso; ``image_prestrided``: the images were reduced to the
-    pixels the torso's first convolution reads, `camrl_jax.nets.first_conv_pixels`).
+    pixels the torso's first convolution reads, `camrl_jax.conv_layout.first_conv_pixels`).
     """
 
     task_names: tuple[str, ...]
@@ -81,6 +81,9 @@ class TaskEnv(abc.ABC):
     obs_dtype: np.dtype = np.dtype(np.float32)
     image_shape: tuple[int, int, int] | None = None  # (H, W, C) of flattened image observations
     image_prestrided: bool = False  # images hold only the pixels the first conv reads
+    # A pure-JAX suite's jittable interface (`camrl_jax.envs.brax.DeviceEnv`), which the
+    # on-device loop steps inside jitted scans; None: stepped from Python only
+    device_env = None
 
     @property
     def action_mask(self) -> np.ndarray:

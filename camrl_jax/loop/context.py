@@ -17,11 +17,10 @@ from camrl_jax import distributed
 from camrl_jax.checkpoint import rng_state, set_rng_state
 from camrl_jax.config import ConfigError, TrainConfig
 from camrl_jax.envs import TaskEnv, UnknownTaskSetError, get_task_set, make_env
-from camrl_jax.errors import NonFiniteError
+from camrl_jax.errors import NonFiniteError, check_finite
 from camrl_jax.loop.episodes import EpisodeStats
 from camrl_jax.sharding import from_local_rows, local_task_slice, task_mesh
 
-METRIC_ORDER = ("critic_loss", "q_mean", "actor_loss", "regulariser", "alpha_loss", "alpha")
 COUNTERS = ("epoch", "env_steps", "update_calls", "act_calls", "wall_time")
 
 
@@ -48,6 +47,9 @@ class RunContext:
         except Exception:
             self.env.close()  # no orphaned environment workers
             raise
+        # derived sizes: G gradient steps per update call, chunks of `update_every` per epoch
+        self.updates_per_call = cfg.update_every * cfg.updates_per_step
+        self.chunks_per_epoch = cfg.steps_per_epoch // cfg.update_every
         k_init, self.act_key, self.update_key = jax.random.split(jax.random.key(cfg.seed), 3)
         self.init_key = k_init
         self.np_rng = np.random.default_rng(cfg.seed)
@@ -131,19 +133,13 @@ class RunContext:
 
     # --- NaN / inf ----------------------------------------------------------------------------
     def check_finite(self, values: dict, task: int | None = None, names=None) -> None:
-        """Raise `NonFiniteError` naming the task and quantity of the first NaN/inf: `values`
-        are arrays over the tasks `names` (default all T), or scalars of task `task`."""
+        """`errors.check_finite` in training: `values` are arrays `[T, ...]` over the tasks
+        `names` (default all T), or values of task `task` alone; the message says after how
+        many env steps per task."""
+        if task is not None:
+            names = (self.task_names[task],)
         names = self.task_names if names is None else names
-        # Upstream quantities first: a NaN critic loss makes every later loss NaN too.
-        order = sorted(values, key=lambda k: METRIC_ORDER.index(k) if k in METRIC_ORDER else 99)
-        for name in order:
-            bad = np.flatnonzero(~np.isfinite(np.atleast_1d(np.asarray(values[name]))))
-            if bad.size:
-                task = names[bad[0]] if task is None else self.task_names[task]
-                raise NonFiniteError(
-                    f"non-finite {name} in task '{task}' after {self.env_steps} env steps per "
-                    "task; stopping (everything written so far is kept)"
-                )
+        check_finite(values, names, f"after {self.env_steps} env steps per task")
 
     def check_local(self, values: dict) -> None:
         """`check_finite` of `[T_local]` values of this process's tasks. With several

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from camrl_jax import replay as rb
-from camrl_jax.evaluate import check_finite
+from camrl_jax.errors import check_finite
 from camrl_jax.loop.context import RunContext
 from camrl_jax.loop.host import HostEnvLoop
 from camrl_jax.loop.learner import ReplayLearner
@@ -38,16 +38,14 @@ class DeviceEnvLoop:
     def __init__(self, ctx: RunContext, learner: ReplayLearner):
         self.ctx, self.learner = ctx, learner
         self.host = HostEnvLoop(ctx, learner)  # mutual evaluation steps tasks from the host
-        self.device_env = self.env.device_env
+        self.device_env = self.ctx.env.device_env
         # The env state is stacked [T, ...] like the agents: split it over the same task mesh,
         # so that each device steps the environments of its own tasks.
-        self.env.env_state = shard_tasks(self.env.env_state, ctx.mesh)
+        self.ctx.env.env_state = shard_tasks(self.ctx.env.env_state, ctx.mesh)
         self.prefill_key = jax.random.fold_in(ctx.act_key, 2**31 - 1)  # past any act_calls
         self._epoch = jax.jit(self._epoch_impl, donate_argnums=(0, 1, 2))
         self._prefill_chunk = jax.jit(self._random_chunk, donate_argnums=(0, 1))
         self._evaluate = jax.jit(self._evaluate_impl, static_argnums=2)
-
-    env = property(lambda self: self.ctx.env)
 
     # --- the jitted programs ------------------------------------------------------------------
     def _collect(self, state, env_state, act_calls):
@@ -85,7 +83,7 @@ class DeviceEnvLoop:
 
     def _random_chunk(self, replay, env_state, key):
         """`n` uniform-random-action steps of all tasks, inserted (prefill)."""
-        env = self.env
+        env = self.ctx.env
 
         def body(env_state, k):
             action = jax.random.uniform(k, (env.num_tasks, env.act_dim), minval=-1.0, maxval=1.0)
@@ -105,26 +103,26 @@ class DeviceEnvLoop:
         ctx, learner = self.ctx, self.learner
         for c in range(-(-ctx.cfg.prefill // ctx.cfg.update_every)):
             key = jax.random.fold_in(self.prefill_key, c)
-            learner.replay, self.env.env_state, record = self._prefill_chunk(
-                learner.replay, self.env.env_state, key
+            learner.replay, self.ctx.env.env_state, record = self._prefill_chunk(
+                learner.replay, self.ctx.env.env_state, key
             )
             self._record_steps(record)
-        ctx.obs = np.array(self.env.env_state.obs)
+        ctx.obs = np.array(self.ctx.env.env_state.obs)
 
     def parallel_epoch(self) -> dict:
         """One parallel-mode epoch as one jitted call; see the module docstring."""
         ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
         ctx.stats.clear()
-        learner.state, learner.replay, self.env.env_state, metrics, record = self._epoch(
-            learner.state, learner.replay, self.env.env_state, ctx.act_calls, ctx.update_calls
+        learner.state, learner.replay, self.ctx.env.env_state, metrics, record = self._epoch(
+            learner.state, learner.replay, self.ctx.env.env_state, ctx.act_calls, ctx.update_calls
         )
         ctx.act_calls += cfg.steps_per_epoch
-        ctx.update_calls += cfg.steps_per_epoch // cfg.update_every
+        ctx.update_calls += ctx.chunks_per_epoch
         self._record_steps(jax.device_get(record))
         metrics = jax.device_get(metrics)  # [chunks, T]
-        ctx.check_finite(metrics)
-        ctx.advance_progress(cfg.steps_per_epoch * self.env.num_tasks)
-        ctx.obs = np.array(self.env.env_state.obs)
+        ctx.check_finite({k: np.moveaxis(v, -1, 0) for k, v in metrics.items()})  # [T, chunks]
+        ctx.advance_progress(cfg.steps_per_epoch * self.ctx.env.num_tasks)
+        ctx.obs = np.array(self.ctx.env.env_state.obs)
         train_return, train_success = ctx.stats.means()
         return {
             "mode": "parallel",
@@ -150,7 +148,7 @@ class DeviceEnvLoop:
         """`HostEnvLoop.keep_training`; the restored env state goes back onto the mesh."""
         with self.host.keep_training() as touched:
             yield touched
-        self.env.env_state = shard_tasks(self.env.env_state, self.ctx.mesh)
+        self.ctx.env.env_state = shard_tasks(self.ctx.env.env_state, self.ctx.mesh)
 
     def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
         """`episodes` deterministic-policy episodes of every task, on device, from their own
@@ -158,7 +156,7 @@ class DeviceEnvLoop:
         consumed). The training episodes' env state and the reset key stay as they were. A NaN
         or inf action, reward or observation in the steps the host loop would take (or a
         non-finite mean return) raises `NonFiniteError` naming the task, as `evaluate` does."""
-        start = shard_tasks(self.env.peek_reset(), self.ctx.mesh)
+        start = shard_tasks(self.ctx.env.peek_reset(), self.ctx.mesh)
         mean_return, success, bad = jax.device_get(
             self._evaluate(self.learner.state, start, episodes)
         )
@@ -166,7 +164,7 @@ class DeviceEnvLoop:
         check_finite(
             {**flags, "return": mean_return},
             self.ctx.task_names,
-            f"evaluation (on device; {episodes} episodes counted)",
+            f"during evaluation (on device; {episodes} episodes counted)",
         )
         return mean_return, success
 
@@ -175,7 +173,7 @@ class DeviceEnvLoop:
         task) and average the first `episodes` finished ones: `(return [T], success [T], bad)`,
         `bad` `{"action", "reward", "observation": [T] bool}`: that quantity was NaN or inf at
         a step the host loop takes (while some task has fewer than `episodes` episodes)."""
-        num_tasks = self.env.num_tasks
+        num_tasks = self.ctx.env.num_tasks
         act = self.learner.agent.act_deterministic
 
         def body(carry, _):
@@ -202,14 +200,14 @@ class DeviceEnvLoop:
         zeros = jnp.zeros(num_tasks)
         bad = {k: zeros > 0 for k in ("action", "reward", "observation")}
         init = (env_state, zeros, zeros > 0, jnp.zeros(num_tasks, jnp.int32), zeros, zeros, bad)
-        carry, _ = jax.lax.scan(body, init, None, length=episodes * self.env.max_episode_steps)
+        carry, _ = jax.lax.scan(body, init, None, length=episodes * self.ctx.env.max_episode_steps)
         return carry[4] / episodes, carry[5] / episodes, carry[6]
 
     # --- checkpoints --------------------------------------------------------------------------
     def load_env_state(self, env_state) -> None:
         """A resume: the saved env state, put back onto the task mesh."""
         self.host.load_env_state(env_state)
-        self.env.env_state = shard_tasks(self.env.env_state, self.ctx.mesh)
+        self.ctx.env.env_state = shard_tasks(self.ctx.env.env_state, self.ctx.mesh)
 
 
 def _swap_steps_and_tasks(tree):

@@ -27,24 +27,22 @@ class HostEnvLoop:
     def __init__(self, ctx: RunContext, learner):
         self.ctx, self.learner = ctx, learner
 
-    env = property(lambda self: self.ctx.env)
-
     # --- stepping all tasks -------------------------------------------------------------------
     def random_actions(self) -> np.ndarray:
         """Uniform random actions of this process's tasks: drawn for all T tasks, so that every
         process's generator and the actions equal a one-process run's."""
         ctx = self.ctx
         if ctx.processes == 1:
-            return self.env.random_actions(ctx.np_rng)
-        return self.env.actions_from_uniform(
-            ctx.np_rng.uniform(size=(ctx.num_tasks, self.env.uniform_width))[ctx.local]
+            return self.ctx.env.random_actions(ctx.np_rng)
+        return self.ctx.env.actions_from_uniform(
+            ctx.np_rng.uniform(size=(ctx.num_tasks, self.ctx.env.uniform_width))[ctx.local]
         )
 
     def collect_steps(self, num_steps: int, act=None, env_action=None) -> list[tuple]:
         """Step this process's tasks `num_steps` times with `act(obs) -> actions` (None:
         uniform random actions), the envs getting `env_action(actions)` (default the actions
         themselves); return each step's `(obs, action, reward, next_obs, terminated, done)`."""
-        ctx, env, steps = self.ctx, self.env, []
+        ctx, env, steps = self.ctx, self.ctx.env, []
         for _ in range(num_steps):
             if act is None:
                 action = self.random_actions()
@@ -81,8 +79,7 @@ class HostEnvLoop:
         ctx, learner = self.ctx, self.learner
         ctx.stats.clear()
         learner.start_epoch()
-        num_chunks = ctx.cfg.steps_per_epoch // ctx.cfg.update_every
-        chunks = [learner.train_chunk(self) for _ in range(num_chunks)]
+        chunks = [learner.train_chunk(self) for _ in range(ctx.chunks_per_epoch)]
         chunks = [c for c in (*chunks, learner.fetch_updates()) if c is not None]
         metrics = {k: np.mean([c[k] for c in chunks], axis=0) for k in chunks[0]}
         train_return, train_success = ctx.episode_means()
@@ -95,45 +92,43 @@ class HostEnvLoop:
 
     # --- evaluations --------------------------------------------------------------------------
     @contextlib.contextmanager
-    def keep_training(self):
+    def keep_training(self, every_task: bool = False):
         """Inside: evaluation episodes (`TaskEnv.evaluation`). After: the training episodes go
-        on where they were (the environments' state saved before is restored); a suite that
-        cannot save its state (Atari) restarts the episodes of the tasks the block adds to the
+        on where they were (the environments' state saved before is restored). A suite that
+        cannot save its state (Atari) restarts the episodes instead: of every task with
+        `every_task` (one reset of the whole env), else of the tasks the block adds to the
         yielded set."""
-        training = self.env.get_state()
+        ctx, env = self.ctx, self.ctx.env
+        training = env.get_state()
         touched: set[int] = set()
-        with self.env.evaluation():
+        with env.evaluation():
             yield touched
         if training is not None:
-            self.env.set_state(training)
+            env.set_state(training)
+        elif every_task:
+            ctx.restart_episodes()
         else:
-            mine = (self.ctx.local_index(t) for t in touched)
+            mine = (ctx.local_index(t) for t in touched)
             for task in sorted(t for t in mine if t is not None):
-                self.ctx.obs[task] = self.env.reset_task(task)
-                self.ctx.stats.discard_task(task)
+                ctx.obs[task] = env.reset_task(task)
+                ctx.stats.discard_task(task)
 
     def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
         """`episodes` deterministic-policy episodes of every task, all tasks stepping together
         (SPEC section 12): `(mean return [T], success rate [T])`. The training episodes are not
-        touched: the environments' state is saved before and restored after, so they continue
-        where they were (a suite that cannot save its state, Atari, restarts them). The replay
-        buffer never sees an evaluation step. A NaN or inf in it raises `NonFiniteError` (on
-        every process together, as in training)."""
+        touched (`keep_training`: they continue where they were; a suite that cannot save its
+        state, Atari, restarts them). The replay buffer never sees an evaluation step. A NaN or
+        inf in it raises `NonFiniteError` (on every process together, as in training)."""
         ctx = self.ctx
         policy = self.learner.policies.deterministic(self.learner.state)
-        training = self.env.get_state()
-        with self.env.evaluation():
+        with self.keep_training(every_task=True):
             try:
-                result = evaluate(self.env, policy, episodes)
+                result = evaluate(ctx.env, policy, episodes)
             except NonFiniteError as e:
                 if ctx.processes == 1:
                     raise
                 ctx.defer(e)  # raised by `agree_finite` below
-                result = (np.full(self.env.num_tasks, np.nan),) * 2
-        if training is not None:
-            self.env.set_state(training)
-        else:
-            ctx.restart_episodes()
+                result = (np.full(ctx.env.num_tasks, np.nan),) * 2
         ctx.agree_finite()
         return tuple(ctx.gather(r) for r in result)
 
@@ -143,4 +138,4 @@ class HostEnvLoop:
         if env_state is None:
             self.ctx.restart_episodes()
         else:
-            self.env.set_state(env_state)
+            self.ctx.env.set_state(env_state)

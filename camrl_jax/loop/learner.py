@@ -26,7 +26,7 @@ from camrl_jax import replay as rb
 from camrl_jax.agent import Agent
 from camrl_jax.baselines.ac import AC, Rollout
 from camrl_jax.config import replay_capacity_for
-from camrl_jax.imitation import IMITATION_STREAM, make_imitation
+from camrl_jax.imitation import IMITATION_STREAM, check_capacity, make_imitation
 from camrl_jax.loop.context import RunContext
 from camrl_jax.sharding import acting_device, create_sharded
 
@@ -97,27 +97,29 @@ class ReplayLearner:
         ctx: RunContext,
         agent: Agent,
         replay_capacity: int | None = None,
-        first_fill: int | None = None,
+        demos: list[rb.Transition] | None = None,
     ):
-        """`replay_capacity` overrides the config's (a resumed run keeps its checkpoint's);
-        `first_fill` replaces `cfg.prefill` in the automatic one (the most demonstration
-        transitions of a task, with `cfg.demos`)."""
+        """`replay_capacity` overrides the config's (a resumed run keeps its checkpoint's).
+        `demos`: each task's demonstrations for the imitation phase (`imitate`); the automatic
+        capacity counts the most of them instead of `cfg.prefill`, and a capacity below them is
+        refused."""
         cfg, env = ctx.cfg, ctx.env
         self.ctx, self.agent = ctx, agent
         self.state = init_state(ctx, agent)
         num_tasks, obs_dim, act_dim = ctx.num_tasks, env.obs_dim, env.act_dim
         buffer = dict(discrete=env.discrete, obs_dtype=env.obs_dtype)
         per_transition = rb.bytes_per_transition(obs_dim, act_dim, **buffer)
-        sized = cfg if first_fill is None else cfg.replace(prefill=first_fill)
+        sized = cfg if not demos else cfg.replace(prefill=max(len(d.reward) for d in demos))
         self.capacity = replay_capacity or replay_capacity_for(sized, num_tasks, per_transition)
+        if demos:
+            check_capacity(demos, ctx.task_names, self.capacity)
         self.replay = create_sharded(
             lambda: rb.init_replay(num_tasks, self.capacity, obs_dim, act_dim, **buffer),
             ctx.mesh,
         )
         self.replay_bytes = self.capacity * num_tasks * per_transition
         self._insert = jax.jit(rb.insert, donate_argnums=0)
-        num_updates = cfg.update_every * cfg.updates_per_step
-        self.make_update = agent.make_update(cfg.sac.batch_size, num_updates)  # unjitted
+        self.make_update = agent.make_update(cfg.sac.batch_size, ctx.updates_per_call)  # unjitted
         # Overlap acts with the state before an update while it runs: it must stay alive.
         self._update = jax.jit(self.make_update, donate_argnums=() if cfg.overlap else 0)
         self.policies = Policies(ctx, agent)
@@ -232,7 +234,9 @@ class RolloutLearner:
     capacity = replay_bytes = 0
     replay = None
 
-    def __init__(self, ctx: RunContext, ac: AC):
+    def __init__(self, ctx: RunContext, ac: AC, replay_capacity=None, demos=None):
+        """(No replay buffer: `replay_capacity` and `demos`, the arguments every learner of
+        the registry takes, do not apply; `validate` refuses demonstrations for `ac`.)"""
         self.ctx, self.ac = ctx, ac
         self.agent = Agent(ac.init, ac.act, ac.act_deterministic, None, ac.shard)
         self.state = init_state(ctx, self.agent)

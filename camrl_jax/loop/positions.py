@@ -24,8 +24,8 @@ import numpy as np
 
 from camrl_jax import distributed
 from camrl_jax import replay as rb
-from camrl_jax.errors import NonFiniteError
-from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, check_finite, too_many_crashes
+from camrl_jax.errors import NonFiniteError, check_finite
+from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, too_many_crashes
 from camrl_jax.loop.context import RunContext
 from camrl_jax.loop.device import DeviceEnvLoop, step_record
 from camrl_jax.sharding import task_block
@@ -46,8 +46,6 @@ class HostPositions:
         self.ctx, self.learner, self.loop = ctx, learner, loop
         self._metric_names = None  # of a task update's metrics (several processes)
 
-    env = property(lambda self: self.ctx.env)
-
     # --- a curriculum position ----------------------------------------------------------------
     def train_task(self, t: int, task, omega_inputs) -> dict:
         """`K` env steps of task `t` only, in chunks of `update_every`, each followed by G
@@ -62,7 +60,7 @@ class HostPositions:
         `overlap=False`. With several processes the owner of `t` trains it (module
         docstring)."""
         ctx, cfg = self.ctx, self.ctx.cfg
-        chunks = cfg.steps_per_epoch // cfg.update_every
+        chunks = ctx.chunks_per_epoch
         metrics = None
         if ctx.processes > 1:  # every task's weights (Eq. 3) on the owner's device
             omega_inputs = distributed.fetch(omega_inputs)
@@ -91,7 +89,7 @@ class HostPositions:
         block, row = task_block(view(learner.state), t)[:2]
         policies = jax.device_put(block, acting)  # task t's device's rows (row `row`)
         chunks, pending = [], None
-        for _ in range(cfg.steps_per_epoch // cfg.update_every):
+        for _ in range(ctx.chunks_per_epoch):
             batch = self.collect_task(t, cfg.update_every, task.act, (policies, row))
             if pending is not None:
                 chunks.append(self._task_metrics(pending, t))
@@ -163,7 +161,7 @@ class HostPositions:
             obs = ctx.obs[here].copy()  # ctx.obs[here] is overwritten in place below
             action = np.asarray(act(block, row, obs, ctx.act_calls))
             ctx.act_calls += 1
-            result = self.env.step_task(here, action)
+            result = self.ctx.env.step_task(here, action)
             ctx.check_finite({"reward": result.reward, "action": action.sum()}, task=t)
             steps.append((obs, action, result.reward, result.next_obs, result.terminated))
             done = bool(result.terminated) or bool(result.truncated)
@@ -193,7 +191,7 @@ class HostPositions:
         ctx = self.ctx
         policies = self.learner.policies.copy(self.learner.state, one_device=True)
         here = [k for k, (_, task) in enumerate(directions) if ctx.local_index(task) is not None]
-        groups = [here] if self.env.steps_tasks_together else [[k] for k in here]
+        groups = [here] if self.ctx.env.steps_tasks_together else [[k] for k in here]
         results = {}
         try:
             for group in groups:
@@ -217,7 +215,7 @@ class HostPositions:
     def _run_together(self, directions, indices, policies, act) -> dict[int, tuple[float, int]]:
         """The directions `indices` of `directions` (all on this process's tasks), those on
         different tasks stepped together (`policies_on_tasks`): `{k: (mean return, steps)}`."""
-        env, c, names = self.env, self.ctx.cfg.camrl, self.ctx.task_names
+        env, c, names = self.ctx.env, self.ctx.cfg.camrl, self.ctx.task_names
         queues: dict[int, list[int]] = {}
         for k in indices:
             queues.setdefault(directions[k][1], []).append(k)
@@ -266,7 +264,7 @@ class DevicePositions(HostPositions):
 
     def _make_train_task(self, task):
         cfg, ctx, sac = self.ctx.cfg, self.ctx, task.sac
-        n, chunks = cfg.update_every, cfg.steps_per_epoch // cfg.update_every
+        n, chunks = cfg.update_every, ctx.chunks_per_epoch
         step_one, task_update = self.loop.device_env.step_one, task.update
 
         def train_task(state, replay, env_state, t, omega_inputs, act_calls, update_calls):
@@ -300,7 +298,7 @@ class DevicePositions(HostPositions):
     def train_task(self, t: int, task, omega_inputs) -> dict:
         """`K` env steps of task `t` only and its regularised updates (`task`: CAMRL's
         `TaskTraining`), in one jitted call (one process)."""
-        ctx, cfg, learner, env = self.ctx, self.ctx.cfg, self.learner, self.env
+        ctx, cfg, learner, env = self.ctx, self.ctx.cfg, self.learner, self.ctx.env
         if self._train_task is None:
             self._train_task = self._make_train_task(task)
         learner.state, learner.replay, env.env_state, metrics, record = self._train_task(
@@ -313,7 +311,7 @@ class DevicePositions(HostPositions):
             ctx.update_calls,
         )
         ctx.act_calls += cfg.steps_per_epoch
-        ctx.update_calls += cfg.steps_per_epoch // cfg.update_every
+        ctx.update_calls += ctx.chunks_per_epoch
         metrics = jax.device_get(metrics)  # [chunks]
         ctx.check_finite({k: np.asarray(v).reshape(-1) for k, v in metrics.items()}, task=t)
         record = jax.device_get(record)  # [chunks, n] scalars of task t
@@ -335,7 +333,7 @@ class _MutualRun:
     def __init__(self, k: int, policy: int, task: int, here: int, names):
         self.k, self.policy, self.task, self.here = k, policy, task, here
         self.names = (names[task],)
-        self.during = f"mutual evaluation (task '{names[policy]}''s policy on it)"
+        self.during = f"during mutual evaluation (task '{names[policy]}''s policy on it)"
         self.returns, self.steps, self.discarded = [], 0, 0
 
     def start_episode(self, env) -> None:

@@ -23,7 +23,7 @@ class Recorder:
         self.steps_per_epoch = None  # the run's (results.md's budget)
 
     def open(self, description: dict) -> None:
-        """Start writing: `config.json` holds `description` (`Trainer.describe`)."""
+        """Start writing: `config.json` holds `description` (`camrl_jax.train.describe`)."""
         self.steps_per_epoch = description.get("config", {}).get("steps_per_epoch")
         if self.main:
             self.logger = RunLogger(self.run_dir, self.task_names)
