@@ -25,7 +25,7 @@ import numpy as np
 from camrl_jax import distributed
 from camrl_jax import replay as rb
 from camrl_jax.errors import NonFiniteError, check_finite
-from camrl_jax.evaluate import MAX_DISCARDED_EPISODES, too_many_crashes
+from camrl_jax.evaluate import EpisodeTally
 from camrl_jax.loop.context import RunContext
 from camrl_jax.loop.device import DeviceEnvLoop, step_record
 from camrl_jax.sharding import task_block
@@ -226,7 +226,7 @@ class HostPositions:
             if queues[task]:
                 k = queues[task].pop(0)
                 policy = directions[k][0]
-                runs[task] = _MutualRun(k, policy, task, self.ctx.local_index(task), names)
+                runs[task] = _MutualRun(k, policy, task, self.ctx.local_index(task), names, c)
                 runs[task].start_episode(env)
             else:
                 del runs[task]
@@ -244,9 +244,9 @@ class HostPositions:
             stepped = env.step_tasks([runs[task].here for task in tasks], actions)
             for task, result in zip(tasks, stepped):
                 run = runs[task]
-                if not run.record_step(env, result, c):
+                if not run.record_step(env, result):
                     continue
-                if len(run.returns) < c.mutual_episodes:
+                if not run.tally.complete[0]:
                     run.start_episode(env)
                     continue
                 results[run.k] = run.result()
@@ -328,37 +328,31 @@ class DevicePositions(HostPositions):
 
 class _MutualRun:
     """One direction of `policies_on_tasks` in progress: direction `k`, task `policy`'s policy
-    on task `task` (this process's task `here`), its finished episodes' returns and its steps."""
+    on task `task` (this process's task `here`); its episodes are an `EpisodeTally` of one row,
+    each episode starting from a reset of the task and ending at `mutual_horizon` steps."""
 
-    def __init__(self, k: int, policy: int, task: int, here: int, names):
+    def __init__(self, k: int, policy: int, task: int, here: int, names, c):
         self.k, self.policy, self.task, self.here = k, policy, task, here
         self.names = (names[task],)
         self.during = f"during mutual evaluation (task '{names[policy]}''s policy on it)"
-        self.returns, self.steps, self.discarded = [], 0, 0
+        self.tally = EpisodeTally(
+            self.names, c.mutual_episodes, c.mutual_horizon, "mutual evaluation"
+        )
 
     def start_episode(self, env) -> None:
-        self.obs, self.total, self.length = env.reset_task(self.here), 0.0, 0
+        self.obs = env.reset_task(self.here)
         self.restarts = env.worker_restart_counts()[self.here]  # a restart in the reset is fine
 
-    def record_step(self, env, result, c) -> bool:
+    def record_step(self, env, result) -> bool:
         """Add one step's `result`; whether the episode ended (a crashed one is discarded)."""
         values = {"reward": result.reward, "observation": result.next_obs}
         check_finite(values, self.names, self.during)
-        self.total, self.obs = self.total + float(result.reward), result.obs
-        self.steps, self.length = self.steps + 1, self.length + 1
+        self.obs = result.obs
         crashed = env.worker_restart_counts()[self.here] > self.restarts
         ended = bool(result.terminated) or bool(result.truncated)
-        if not (crashed or ended or self.length >= c.mutual_horizon):
-            return False
-        if crashed:
-            self.discarded += 1
-            if self.discarded > MAX_DISCARDED_EPISODES:
-                raise too_many_crashes(self.names[0], "mutual evaluation")
-        else:
-            self.returns.append(self.total)
-        return True
+        return bool(self.tally.add(result.reward, 0.0, ended, crashed)[0])
 
     def result(self) -> tuple[float, int]:
-        mean = np.mean(self.returns)
+        mean = self.tally.means()[0]
         check_finite({"return": mean}, self.names, self.during)
-        return float(mean), self.steps
+        return float(mean[0]), int(self.tally.steps[0])
