@@ -70,6 +70,9 @@ FAKE_CASES = tuple(f"fake-{algo}" for algo in ALGOS)  # conftest's FakeTaskEnv
 # In the suite, all five (jitted, 20 s together): the host loop's two modes and mutual
 # evaluation, a shared-network agent, Distral's two networks, the on-policy loop.
 SUITE_CASES = FAKE_CASES
+# The path of another machine kind (a fresh process's bits, then the tolerance) on one of them,
+# on the records' own machine kind; elsewhere every case takes that path, and this reuses them.
+OTHER_KIND_CASES = ("fake-sac",)
 OUTSIDE_CASES = (*(f"mt3-{algo}" for algo in ALGOS), "cheetah-vel-sac", "cheetah-vel-camrl")
 WALL_CLOCK_FIELDS = ("time", "wall_time", "env_steps_per_s", "eval_time")
 
@@ -340,9 +343,9 @@ def suite_run(case: str) -> dict:
 
 
 @functools.cache
-def fresh_runs(xla_flags: str) -> dict:
-    """The suite's cases in a fresh process under `xla_flags`."""
-    return run_in_fresh_process(SUITE_CASES, xla_flags)
+def fresh_runs(xla_flags: str, cases: tuple[str, ...] = SUITE_CASES) -> dict:
+    """The suite's `cases` in a fresh process under `xla_flags`."""
+    return run_in_fresh_process(cases, xla_flags)
 
 
 def _suite_flags() -> str:
@@ -360,15 +363,17 @@ def test_a_run_reproduces_its_recorded_outputs(case: str) -> None:
 @pytest.mark.slow
 def test_records_of_another_machine_kind_are_checked_to_the_measured_tolerance(tmp_path):
     """The records in a temporary copy whose machine field names another CPU: the same runs
-    pass, through the determinism and tolerance checks."""
+    pass, through the determinism and tolerance checks (`OTHER_KIND_CASES`)."""
     reference = load()
-    for case in SUITE_CASES:
+    recorded_here = machine() == reference["cases"][OTHER_KIND_CASES[0]]["machine"]
+    cases = OTHER_KIND_CASES if recorded_here else SUITE_CASES
+    for case in cases:
         reference["cases"][case]["machine"]["cpu"] = "Another CPU"
     copy_path = tmp_path / "reference_outputs.json"
     copy_path.write_text(json.dumps(reference))
     for case, want in load(copy_path)["cases"].items():
-        if case in SUITE_CASES:
-            rerun = lambda case=case: fresh_runs(_suite_flags())[case]
+        if case in cases:
+            rerun = lambda case=case: fresh_runs(_suite_flags(), cases)[case]
             assert check(suite_run(case), want, rerun).startswith("to the measured")
 
 
