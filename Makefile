@@ -139,13 +139,16 @@ help:
 setup: $(STAMP)
 
 # Re-installs only when pyproject.toml changes. uv installs the project's 1 GB of wheels in
-# about 20 s on a fresh machine, pip in about 75 (both downloading); pip installs them where uv
-# cannot (uv reads no pip.conf: an index that only pip's configuration names).
+# about 40 s on a fresh machine, pip in about 75 (both downloading); pip installs them where uv
+# cannot (uv reads no pip.conf: an index that only pip's configuration names). Both compile the
+# bytecode at install, as pip does by default: where PYTHONDONTWRITEBYTECODE is set (these
+# machines) a process never writes it, and every Python process of a run or of the test suite
+# would compile JAX from source again (5.8 s an import instead of 2.7).
 UV_VERSION := 0.13.15
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	($(PY) -m pip install --quiet uv==$(UV_VERSION) && \
-		$(PY) -m uv pip install --quiet --python $(PY) -e '.[dev]') || \
+		$(PY) -m uv pip install --quiet --compile-bytecode --python $(PY) -e '.[dev]') || \
 		($(PY) -m pip install --quiet --upgrade pip && $(PY) -m pip install --quiet -e '.[dev]')
 	touch $(STAMP)
 
