@@ -259,7 +259,7 @@ def main(argv=None) -> int:
     t.add_argument(
         "--cpu-acting-device", action="store_true", help="one more host device for acting"
     )
-    b = sub.add_parser("brax", help="on-device Brax epoch vs the host-driven trainer")
+    b = sub.add_parser("brax", help="on-device Brax epoch vs the host-stepped loop")
     b.add_argument("--tasks", default="cheetah-vel")
     b.add_argument("--steps", type=int, default=500, help="env steps per task per epoch")
     b.add_argument("--seconds", type=float, default=30.0)
