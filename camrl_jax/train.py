@@ -136,7 +136,7 @@ def train(cfg: TrainConfig, env: TaskEnv | None = None) -> Path:
     with stop or contextlib.nullcontext():
         try:
             with build_parts(cfg, env, replay_capacity=capacity) as parts:
-                return run_parts(parts, run_dir, saved is not None, stop)
+                return _run_parts(parts, run_dir, saved is not None, stop or StopRequest())
         except RunInterrupted as e:  # (a second signal: raised wherever the run was)
             e.run_dir, e.epoch = run_dir, latest_epoch(run_dir) if e.epoch is None else e.epoch
             raise
@@ -149,9 +149,14 @@ def run_parts(
     checkpoint in `run_dir`, record its start and train its epochs there; return `run_dir`.
     For a tool or a test that reaches into a part before the run (`train` checks the
     directory; this only creates it)."""
-    ctx, stop = parts.ctx, stop or StopRequest()
     if distributed.is_main():
         claim_run_dir(run_dir)
+    return _run_parts(parts, run_dir, resumed, stop or StopRequest())
+
+
+def _run_parts(parts: RunParts, run_dir: Path, resumed: bool, stop: StopRequest) -> Path:
+    """`run_parts` in a claimed `run_dir`."""
+    ctx = parts.ctx
     recorder = Recorder(run_dir, ctx.task_names)
     try:
         if resumed:
