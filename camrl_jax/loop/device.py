@@ -38,10 +38,11 @@ class DeviceEnvLoop:
     def __init__(self, ctx: RunContext, learner: ReplayLearner):
         self.ctx, self.learner = ctx, learner
         self.host = HostEnvLoop(ctx, learner)  # mutual evaluation steps tasks from the host
-        self.device_env = self.ctx.env.device_env
+        env = ctx.env
+        self.device_env = env.device_env
         # The env state is stacked [T, ...] like the agents: split it over the same task mesh,
         # so that each device steps the environments of its own tasks.
-        self.ctx.env.env_state = shard_tasks(self.ctx.env.env_state, ctx.mesh)
+        env.env_state = shard_tasks(env.env_state, ctx.mesh)
         self.prefill_key = jax.random.fold_in(ctx.act_key, 2**31 - 1)  # past any act_calls
         self._epoch = jax.jit(self._epoch_impl, donate_argnums=(0, 1, 2))
         self._prefill_chunk = jax.jit(self._random_chunk, donate_argnums=(0, 1))
@@ -100,29 +101,29 @@ class DeviceEnvLoop:
     def prefill(self) -> None:
         """`cfg.prefill` uniform-random-action steps per task, on device, in chunks of
         `update_every` (rounded up to whole chunks)."""
-        ctx, learner = self.ctx, self.learner
+        ctx, learner, env = self.ctx, self.learner, self.ctx.env
         for c in range(-(-ctx.cfg.prefill // ctx.cfg.update_every)):
             key = jax.random.fold_in(self.prefill_key, c)
-            learner.replay, self.ctx.env.env_state, record = self._prefill_chunk(
-                learner.replay, self.ctx.env.env_state, key
+            learner.replay, env.env_state, record = self._prefill_chunk(
+                learner.replay, env.env_state, key
             )
             self._record_steps(record)
-        ctx.obs = np.array(self.ctx.env.env_state.obs)
+        ctx.obs = np.array(env.env_state.obs)
 
     def parallel_epoch(self) -> dict:
         """One parallel-mode epoch as one jitted call; see the module docstring."""
-        ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
+        ctx, cfg, learner, env = self.ctx, self.ctx.cfg, self.learner, self.ctx.env
         ctx.stats.clear()
-        learner.state, learner.replay, self.ctx.env.env_state, metrics, record = self._epoch(
-            learner.state, learner.replay, self.ctx.env.env_state, ctx.act_calls, ctx.update_calls
+        learner.state, learner.replay, env.env_state, metrics, record = self._epoch(
+            learner.state, learner.replay, env.env_state, ctx.act_calls, ctx.update_calls
         )
         ctx.act_calls += cfg.steps_per_epoch
         ctx.update_calls += ctx.chunks_per_epoch
         self._record_steps(jax.device_get(record))
         metrics = jax.device_get(metrics)  # [chunks, T]
         ctx.check_finite({k: np.moveaxis(v, -1, 0) for k, v in metrics.items()})  # [T, chunks]
-        ctx.advance_progress(cfg.steps_per_epoch * self.ctx.env.num_tasks)
-        ctx.obs = np.array(self.ctx.env.env_state.obs)
+        ctx.advance_progress(cfg.steps_per_epoch * env.num_tasks)
+        ctx.obs = np.array(env.env_state.obs)
         train_return, train_success = ctx.stats.means()
         return {
             "mode": "parallel",
@@ -148,7 +149,8 @@ class DeviceEnvLoop:
         """`HostEnvLoop.keep_training`; the restored env state goes back onto the mesh."""
         with self.host.keep_training() as touched:
             yield touched
-        self.ctx.env.env_state = shard_tasks(self.ctx.env.env_state, self.ctx.mesh)
+        env = self.ctx.env
+        env.env_state = shard_tasks(env.env_state, self.ctx.mesh)
 
     def evaluate(self, episodes: int) -> tuple[np.ndarray, np.ndarray]:
         """`episodes` deterministic-policy episodes of every task, on device, from their own
@@ -173,7 +175,7 @@ class DeviceEnvLoop:
         task) and average the first `episodes` finished ones: `(return [T], success [T], bad)`,
         `bad` `{"action", "reward", "observation": [T] bool}`: that quantity was NaN or inf at
         a step the host loop takes (while some task has fewer than `episodes` episodes)."""
-        num_tasks = self.ctx.env.num_tasks
+        num_tasks, max_steps = self.ctx.env.num_tasks, self.ctx.env.max_episode_steps
         act = self.learner.agent.act_deterministic
 
         def body(carry, _):
@@ -200,14 +202,15 @@ class DeviceEnvLoop:
         zeros = jnp.zeros(num_tasks)
         bad = {k: zeros > 0 for k in ("action", "reward", "observation")}
         init = (env_state, zeros, zeros > 0, jnp.zeros(num_tasks, jnp.int32), zeros, zeros, bad)
-        carry, _ = jax.lax.scan(body, init, None, length=episodes * self.ctx.env.max_episode_steps)
+        carry, _ = jax.lax.scan(body, init, None, length=episodes * max_steps)
         return carry[4] / episodes, carry[5] / episodes, carry[6]
 
     # --- checkpoints --------------------------------------------------------------------------
     def load_env_state(self, env_state) -> None:
         """A resume: the saved env state, put back onto the task mesh."""
         self.host.load_env_state(env_state)
-        self.ctx.env.env_state = shard_tasks(self.ctx.env.env_state, self.ctx.mesh)
+        env = self.ctx.env
+        env.env_state = shard_tasks(env.env_state, self.ctx.mesh)
 
 
 def _swap_steps_and_tasks(tree):

@@ -33,16 +33,17 @@ class HostEnvLoop:
         process's generator and the actions equal a one-process run's."""
         ctx = self.ctx
         if ctx.processes == 1:
-            return self.ctx.env.random_actions(ctx.np_rng)
-        return self.ctx.env.actions_from_uniform(
-            ctx.np_rng.uniform(size=(ctx.num_tasks, self.ctx.env.uniform_width))[ctx.local]
+            return ctx.env.random_actions(ctx.np_rng)
+        return ctx.env.actions_from_uniform(
+            ctx.np_rng.uniform(size=(ctx.num_tasks, ctx.env.uniform_width))[ctx.local]
         )
 
     def collect_steps(self, num_steps: int, act=None, env_action=None) -> list[tuple]:
         """Step this process's tasks `num_steps` times with `act(obs) -> actions` (None:
         uniform random actions), the envs getting `env_action(actions)` (default the actions
         themselves); return each step's `(obs, action, reward, next_obs, terminated, done)`."""
-        ctx, env, steps = self.ctx, self.ctx.env, []
+        ctx, steps = self.ctx, []
+        env = ctx.env
         for _ in range(num_steps):
             if act is None:
                 action = self.random_actions()
@@ -98,7 +99,8 @@ class HostEnvLoop:
         cannot save its state (Atari) restarts the episodes instead: of every task with
         `every_task` (one reset of the whole env), else of the tasks the block adds to the
         yielded set."""
-        ctx, env = self.ctx, self.ctx.env
+        ctx = self.ctx
+        env = ctx.env
         training = env.get_state()
         touched: set[int] = set()
         with env.evaluation():

@@ -161,7 +161,7 @@ class HostPositions:
             obs = ctx.obs[here].copy()  # ctx.obs[here] is overwritten in place below
             action = np.asarray(act(block, row, obs, ctx.act_calls))
             ctx.act_calls += 1
-            result = self.ctx.env.step_task(here, action)
+            result = ctx.env.step_task(here, action)
             ctx.check_finite({"reward": result.reward, "action": action.sum()}, task=t)
             steps.append((obs, action, result.reward, result.next_obs, result.terminated))
             done = bool(result.terminated) or bool(result.truncated)
@@ -191,7 +191,7 @@ class HostPositions:
         ctx = self.ctx
         policies = self.learner.policies.copy(self.learner.state, one_device=True)
         here = [k for k, (_, task) in enumerate(directions) if ctx.local_index(task) is not None]
-        groups = [here] if self.ctx.env.steps_tasks_together else [[k] for k in here]
+        groups = [here] if ctx.env.steps_tasks_together else [[k] for k in here]
         results = {}
         try:
             for group in groups:
@@ -215,7 +215,8 @@ class HostPositions:
     def _run_together(self, directions, indices, policies, act) -> dict[int, tuple[float, int]]:
         """The directions `indices` of `directions` (all on this process's tasks), those on
         different tasks stepped together (`policies_on_tasks`): `{k: (mean return, steps)}`."""
-        env, c, names = self.ctx.env, self.ctx.cfg.camrl, self.ctx.task_names
+        ctx = self.ctx
+        env, c, names = ctx.env, ctx.cfg.camrl, ctx.task_names
         queues: dict[int, list[int]] = {}
         for k in indices:
             queues.setdefault(directions[k][1], []).append(k)
@@ -226,7 +227,7 @@ class HostPositions:
             if queues[task]:
                 k = queues[task].pop(0)
                 policy = directions[k][0]
-                runs[task] = _MutualRun(k, policy, task, self.ctx.local_index(task), names, c)
+                runs[task] = _MutualRun(k, policy, task, ctx.local_index(task), names, c)
                 runs[task].start_episode(env)
             else:
                 del runs[task]
@@ -298,7 +299,8 @@ class DevicePositions(HostPositions):
     def train_task(self, t: int, task, omega_inputs) -> dict:
         """`K` env steps of task `t` only and its regularised updates (`task`: CAMRL's
         `TaskTraining`), in one jitted call (one process)."""
-        ctx, cfg, learner, env = self.ctx, self.ctx.cfg, self.learner, self.ctx.env
+        ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
+        env = ctx.env
         if self._train_task is None:
             self._train_task = self._make_train_task(task)
         learner.state, learner.replay, env.env_state, metrics, record = self._train_task(
