@@ -81,37 +81,39 @@ class HostPositions:
         return self._from_owner(metrics, t, task, omega_inputs)
 
     def _train_here(self, t: int, task, omega_inputs) -> dict:
+        """`train_task` on this process: the rows of task `t`'s device (agents and replay)
+        are taken off the mesh once, trained in place for the position and put back at its
+        end (also when a chunk raises, so `learner` never holds donated buffers)."""
         ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
         view = learner.policies.agent.acting_view
-        device = task_block(learner.state, t)[2]
+        agents, row, device, put_agents = task_block(learner.state, t)
+        replay, _, _, put_replay = task_block(learner.replay, t)
         acting = self._acting_device(device)
         overlap = cfg.overlap and acting != device
-        block, row = task_block(view(learner.state), t)[:2]
-        policies = jax.device_put(block, acting)  # task t's device's rows (row `row`)
+        inputs = jax.device_put(omega_inputs, device)
+        policies = jax.device_put(view(agents), acting)  # task t's device's rows (row `row`)
         chunks, pending = [], None
-        for _ in range(ctx.chunks_per_epoch):
-            batch = self.collect_task(t, cfg.update_every, task.act, (policies, row))
+        try:
+            for _ in range(ctx.chunks_per_epoch):
+                batch = self.collect_task(t, cfg.update_every, task.act, (policies, row))
+                if pending is not None:
+                    chunks.append(self._task_metrics(pending, t))
+                replay = task.insert(replay, row, jax.device_put(batch, device))
+                if overlap:  # the next chunk acts with the policies before this update
+                    policies = jax.device_put(view(agents), acting)
+                key = jax.random.fold_in(ctx.update_key, ctx.update_calls)
+                agents, metrics = task.step(agents, replay, row, key, inputs)
+                ctx.update_calls += 1
+                if overlap:
+                    pending = metrics
+                else:
+                    chunks.append(self._task_metrics(metrics, t))
+                    policies = jax.device_put(view(agents), acting)
+                ctx.advance_progress(cfg.update_every)
             if pending is not None:
                 chunks.append(self._task_metrics(pending, t))
-            replay, row, device, put_replay = task_block(learner.replay, t)
-            replay = task.insert(replay, row, jax.device_put(batch, device))
-            learner.replay = put_replay(replay)
-            agents, row, device, put_agents = task_block(learner.state, t)
-            inputs = jax.device_put(omega_inputs, device)
-            if overlap:  # the next chunk acts with the policies before this update
-                policies = jax.device_put(view(agents), acting)
-            key = jax.random.fold_in(ctx.update_key, ctx.update_calls)
-            agents, metrics = task.step(agents, replay, row, key, inputs)
-            learner.state = put_agents(agents)
-            ctx.update_calls += 1
-            if overlap:
-                pending = metrics
-            else:
-                chunks.append(self._task_metrics(metrics, t))
-                policies = jax.device_put(view(agents), acting)
-            ctx.advance_progress(cfg.update_every)
-        if pending is not None:
-            chunks.append(self._task_metrics(pending, t))
+        finally:
+            learner.state, learner.replay = put_agents(agents), put_replay(replay)
         return {k: float(np.mean([m[k] for m in chunks])) for k in chunks[0]}
 
     def _acting_device(self, device):
