@@ -182,6 +182,21 @@ def test_position_step_compiles_once_over_a_real_run():
         assert position.trace_counter.n == 1 and position._cache_size() == 1
 
 
+def test_a_nan_reward_in_a_curriculum_position_stops_the_run_naming_the_task():
+    """The stepping of one task alone (`HostPositions.collect_task`) checks each step's
+    reward: task 1's first NaN reward, in a curriculum epoch after the parallel warm-up."""
+    from camrl_jax.train import NonFiniteError
+
+    parts = build_parts(camrl_config(always_curriculum=True), env=FakeTaskEnv())
+    with parts:
+        parts.loop.prefill()
+        parts.schedule.epoch(0)  # parallel (the warm-up)
+        parts.ctx.env._nan_after = parts.ctx.env._calls  # every later step of task 1: NaN
+        with pytest.raises(NonFiniteError, match=r"non-finite reward in task 'fake-1' after ") as e:
+            parts.schedule.epoch(1)
+        assert "collect_task" in [entry.name for entry in e.traceback]  # in a position
+
+
 def test_single_task_camrl_is_sac_record_for_record(tmp_path):
     """SPEC section 6, T = 1: every epoch is parallel, so CAMRL trains exactly like SAC (two
     real runs, jitted)."""

@@ -18,6 +18,8 @@ direction on the process of its task.
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -164,7 +166,8 @@ class HostPositions:
             action = np.asarray(act(block, row, obs, ctx.act_calls))
             ctx.act_calls += 1
             result = ctx.env.step_task(here, action)
-            ctx.check_finite({"reward": result.reward, "action": action.sum()}, task=t)
+            if not (math.isfinite(result.reward) and math.isfinite(action.sum())):  # (fast)
+                ctx.check_finite({"reward": result.reward, "action": action.sum()}, task=t)
             steps.append((obs, action, result.reward, result.next_obs, result.terminated))
             done = bool(result.terminated) or bool(result.truncated)
             ctx.stats.add_task(here, float(result.reward), float(result.success), done)
