@@ -84,8 +84,8 @@ class HostPositions:
 
     def _train_here(self, t: int, task, omega_inputs) -> dict:
         """`train_task` on this process: the rows of task `t`'s device (agents and replay)
-        are taken off the mesh once, trained in place for the position and put back at its
-        end (also when a chunk raises, so `learner` never holds donated buffers)."""
+        are taken off the mesh once, trained for the position and put back at its end, also
+        when a check raises (`learner` then holds the latest rows, not donated ones)."""
         ctx, cfg, learner = self.ctx, self.ctx.cfg, self.learner
         view = learner.policies.agent.acting_view
         agents, row, device, put_agents = task_block(learner.state, t)
@@ -166,7 +166,7 @@ class HostPositions:
             action = np.asarray(act(block, row, obs, ctx.act_calls))
             ctx.act_calls += 1
             result = ctx.env.step_task(here, action)
-            if not (math.isfinite(result.reward) and math.isfinite(action.sum())):  # (fast)
+            if not (math.isfinite(result.reward) and math.isfinite(action.sum())):  # then name it
                 ctx.check_finite({"reward": result.reward, "action": action.sum()}, task=t)
             steps.append((obs, action, result.reward, result.next_obs, result.terminated))
             done = bool(result.terminated) or bool(result.truncated)
